@@ -1,0 +1,46 @@
+# stitch_jax — make targets. `make demo` and `make test` are all a fresh machine needs.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.install.stamp
+CONFIG ?= experiments/configs/tiny.json
+RUN_DIR ?= runs/$(basename $(notdir $(CONFIG)))
+TASK ?= pendulum
+export PYTHONUNBUFFERED := 1
+
+.PHONY: help install test demo train suite toy-figures benchmark clean
+
+help:  ## list the targets
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
+
+install: $(STAMP)  ## create .venv and install the package with its dev extra (idempotent)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+test: install  ## run the CPU test suite
+	JAX_PLATFORMS=cpu $(PY) -m pytest -q
+
+demo: install  ## end-to-end STITCH-OPE on the CPU demo task (pendulum suite), prints estimates vs oracle
+	JAX_PLATFORMS=cpu $(PY) -m stitch_jax demo
+
+train: install  ## train a trajectory diffusion model: make train CONFIG=experiments/configs/<name>.json
+	$(PY) -m stitch_jax train --config $(CONFIG) --run-dir $(RUN_DIR)
+
+suite: install  ## build a benchmark suite: make suite TASK=<name> (GPU for the MJX tasks)
+	$(PY) -m stitch_jax suite --task $(TASK)
+
+toy-figures: install  ## write experiments/results/toy_stitching.png and toy_negative_guidance.png
+	JAX_PLATFORMS=cpu $(PY) experiments/toy_figures.py
+
+benchmark: install  ## GPU benchmarks (training, estimate, oracle); results as JSON under runs/benchmarks
+	$(PY) experiments/bench_train.py --out runs/benchmarks/train.json
+	$(PY) experiments/bench_estimate.py --out runs/benchmarks/estimate.json
+	$(PY) experiments/bench_oracle.py --out runs/benchmarks/oracle.json
+
+clean:  ## remove the virtualenv, caches and run outputs
+	rm -rf $(VENV) runs .pytest_cache .hypothesis *.egg-info
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +

@@ -1,0 +1,3 @@
+from stitch_jax.cli import main
+
+main()

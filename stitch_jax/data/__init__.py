@@ -1,0 +1,10 @@
+"""Offline data: transitions, episodes, training windows, normalisation, file I/O."""
+
+from stitch_jax._lazy import lazy_namespace
+
+__getattr__, __dir__ = lazy_namespace(__name__, {
+    "Transitions": "dataset", "Episodes": "dataset",
+    "window_starts": "windows", "gather_windows": "windows",
+    "Normalizer": "normalize",
+    "save_npz": "io", "load_npz": "io", "load_d4rl_hdf5": "io", "load_minari": "io",
+})

@@ -1,0 +1,43 @@
+"""Per-dimension z-score normaliser, a pytree so it can be jitted and checkpointed."""
+
+import flax.struct
+import jax.numpy as jnp
+import numpy as np
+
+
+@flax.struct.dataclass
+class Normalizer:
+    """`mean [D]`, `std [D]`; `normalize` and `unnormalize` act on the last axis and are exact inverses."""
+
+    mean: jnp.ndarray
+    std: jnp.ndarray
+
+    @classmethod
+    def fit(cls, x, min_std: float = 1e-6) -> "Normalizer":
+        """Fit on `x [N, D]` (population std, ddof 0), flooring the std at `min_std` for constant dims."""
+        x = np.asarray(x, np.float64)
+        if x.ndim != 2 or x.shape[0] == 0:
+            raise ValueError(f"Normalizer.fit needs a non-empty [N, D] array, got shape {x.shape}")
+        if not np.isfinite(x).all():
+            raise ValueError(f"Normalizer.fit got a non-finite value at row {int(np.argmax(~np.isfinite(x).all(1)))}")
+        return cls(mean=jnp.asarray(x.mean(0), jnp.float32),
+                   std=jnp.asarray(np.maximum(x.std(0), min_std), jnp.float32))
+
+    @classmethod
+    def for_transitions(cls, transitions, min_std: float = 1e-6) -> "Normalizer":
+        """Statistics over all rows of `concat(observations, actions)`: D = S + A."""
+        return cls.fit(np.concatenate([transitions.observations, transitions.actions], axis=1), min_std)
+
+    @property
+    def dim(self) -> int:
+        return self.mean.shape[-1]
+
+    def normalize(self, x):
+        return (x - self.mean) / self.std
+
+    def unnormalize(self, x):
+        return x * self.std + self.mean
+
+    def take(self, start: int, stop: int) -> "Normalizer":
+        """Normaliser of dims `start:stop` (e.g. `take(0, S)` for states)."""
+        return Normalizer(mean=self.mean[start:stop], std=self.std[start:stop])

@@ -1,0 +1,8 @@
+"""Off-policy estimators behind one interface."""
+
+from stitch_jax._lazy import lazy_namespace
+
+__getattr__, __dir__ = lazy_namespace(__name__, {
+    "StitchOPE": "stitch",
+    "Estimator": "base",
+})

@@ -1,0 +1,11 @@
+"""Policies: Gaussian / tanh-Gaussian MLPs, diffusion policies, scores, behavior cloning, PPO."""
+
+from stitch_jax._lazy import lazy_namespace
+
+__getattr__, __dir__ = lazy_namespace(__name__, {
+    "GaussianPolicy": "gaussian",
+    "score": "scores",
+    "DiffusionPolicy": "diffusion_policy", "train_diffusion_policy": "diffusion_policy",
+    "fit_behavior_cloning": "bc",
+    "PPOConfig": "ppo", "train_ppo": "ppo",
+})
