@@ -1,0 +1,391 @@
+"""Proximal policy optimisation (PPO) in pure JAX, saving policy snapshots along training (for policy ladders).
+
+purejaxrl style: the whole update (vectorised rollout of `num_envs` envs × `unroll_length` steps, GAE, epochs of
+shuffled minibatches) is one pure function; `snapshot_every` updates run as one jitted `lax.scan` chunk, and
+Python only loops over chunks (tqdm: env steps/s, mean episode return, ETA) and records a policy snapshot after
+each one.
+
+The actor is a `GaussianPolicy` with `squash="tanh"`: pre-squash samples u ~ N(μ(s), σ(s)²) are stored and the
+PPO ratio is that of the Gaussian densities of u (the tanh Jacobian depends on u only and cancels); the entropy
+bonus is the pre-squash Gaussian entropy. The critic is a separate MLP. Episodes end at termination (`done`) or at
+`episode_length` steps (truncation); GAE bootstraps through truncations with V(s_T) of the real final observation
+and not through terminations.
+
+Optional observation normalisation (running mean/std over all observations seen, without clipping) is folded
+exactly into the first layer of every saved policy (`fold_obs_normalizer`), so snapshots and the final params are
+plain GaussianPolicy params evaluated on raw observations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm.auto import tqdm
+
+from stitch_jax.policies.gaussian import GaussianPolicy
+
+_ACTIVATIONS = {"tanh": jnp.tanh, "relu": jax.nn.relu, "elu": jax.nn.elu, "silu": jax.nn.silu}
+_LOG_2PI = math.log(2.0 * math.pi)
+OBS_STD_MIN = 1e-2
+"""Floor of the running observation std (keeps folded first-layer weights bounded for near-constant dims)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyper-parameters. One update consumes `num_envs * unroll_length` env steps.
+
+    `episode_length=None` uses the task's `max_episode_steps`. `anneal_lr` decays the learning rate linearly to 0
+    over `num_updates`. `reward_scale` multiplies rewards for the critic/advantages only (logged returns are raw).
+    """
+
+    total_steps: int = 1_000_000
+    num_envs: int = 64
+    unroll_length: int = 128
+    num_epochs: int = 10
+    num_minibatches: int = 8
+    hidden: tuple[int, ...] = (64, 64)
+    value_hidden: tuple[int, ...] = (64, 64)
+    activation: str = "tanh"
+    learning_rate: float = 3e-4
+    anneal_lr: bool = True
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    reward_scale: float = 1.0
+    init_log_std: float = 0.0
+    normalize_observations: bool = False
+    episode_length: int | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        object.__setattr__(self, "value_hidden", tuple(int(h) for h in self.value_hidden))
+        for name in ("total_steps", "num_envs", "unroll_length", "num_epochs", "num_minibatches"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"PPOConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.episode_length is not None and int(self.episode_length) < 1:
+            raise ValueError(f"PPOConfig.episode_length must be >= 1 or None, got {self.episode_length}")
+        if (self.num_envs * self.unroll_length) % self.num_minibatches:
+            raise ValueError(f"num_envs * unroll_length = {self.num_envs * self.unroll_length} is not divisible by "
+                             f"num_minibatches = {self.num_minibatches}")
+        if self.total_steps < self.steps_per_update:
+            raise ValueError(f"total_steps = {self.total_steps} is less than one update "
+                             f"(num_envs * unroll_length = {self.steps_per_update})")
+        if self.activation not in _ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {self.activation!r}")
+        if not 0.0 < self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
+            raise ValueError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {self.gamma}, {self.gae_lambda}")
+        for name in ("learning_rate", "clip_eps", "max_grad_norm", "reward_scale"):
+            if not float(getattr(self, name)) > 0.0:
+                raise ValueError(f"PPOConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.ent_coef < 0.0 or self.vf_coef < 0.0:
+            raise ValueError(f"ent_coef and vf_coef must be >= 0, got {self.ent_coef}, {self.vf_coef}")
+
+    @property
+    def steps_per_update(self) -> int:
+        return self.num_envs * self.unroll_length
+
+    @property
+    def num_updates(self) -> int:
+        return self.total_steps // self.steps_per_update
+
+    def policy(self, task) -> GaussianPolicy:
+        """The actor (and every snapshot's) policy object for `task`."""
+        return GaussianPolicy(task.obs_dim, task.act_dim, hidden=self.hidden, squash="tanh",
+                              activation=self.activation)
+
+    def to_dict(self) -> dict:
+        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
+                for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PPOConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown PPOConfig fields {unknown}")
+        return cls(**d)
+
+
+class PPOLog(NamedTuple):
+    """Per-snapshot training record (numpy `[K]`): snapshot 0 is the initial policy (no episodes, return NaN).
+
+    `mean_return` is the mean undiscounted return of the training episodes that ended during the chunk of updates
+    before the snapshot (NaN where none ended), `episodes` their count.
+    """
+
+    update: np.ndarray
+    env_steps: np.ndarray
+    mean_return: np.ndarray
+    episodes: np.ndarray
+    wall_s: np.ndarray
+
+
+class _ValueMLP(nn.Module):
+    hidden: tuple[int, ...]
+    activation: str
+
+    @nn.compact
+    def __call__(self, x):
+        for h in self.hidden:
+            x = _ACTIVATIONS[self.activation](nn.Dense(h)(x))
+        return nn.Dense(1)(x)[..., 0]
+
+
+@flax.struct.dataclass
+class ObsStats:
+    """Running observation statistics (parallel Welford): `count`, `mean [S]`, `m2 [S]` (sum of squared dev.)."""
+
+    count: jax.Array
+    mean: jax.Array
+    m2: jax.Array
+
+    @classmethod
+    def create(cls, obs_dim: int) -> "ObsStats":
+        return cls(jnp.zeros((), jnp.float32), jnp.zeros((obs_dim,), jnp.float32), jnp.zeros((obs_dim,), jnp.float32))
+
+    def update(self, x) -> "ObsStats":
+        """Merge a batch `x [N, S]`."""
+        n = jnp.float32(x.shape[0])
+        b_mean = x.mean(0)
+        b_m2 = ((x - b_mean) ** 2).sum(0)
+        total = self.count + n
+        delta = b_mean - self.mean
+        return ObsStats(total, self.mean + delta * n / total, self.m2 + b_m2 + delta**2 * self.count * n / total)
+
+    @property
+    def std(self):
+        var = jnp.where(self.count > 0, self.m2 / jnp.maximum(self.count, 1.0), 1.0)
+        return jnp.maximum(jnp.sqrt(var), OBS_STD_MIN)
+
+
+def fold_obs_normalizer(params: dict, mean, std) -> dict:
+    """GaussianPolicy params acting on `(obs − mean) / std` -> equal params acting on raw obs.
+
+    First layer: W' = W / std[:, None], b' = b − (mean / std) @ W (exact up to float rounding). Works on stacked
+    params `[P, ...]` with `mean, std [P, S]` or `[S]`.
+    """
+    layer = params["hidden_0"]
+    kernel, bias = layer["kernel"], layer["bias"]
+    scale = jnp.broadcast_to(1.0 / std, kernel.shape[:-1])
+    shift = jnp.broadcast_to(mean, kernel.shape[:-1]) * scale
+    new = dict(params)
+    new["hidden_0"] = {"kernel": kernel * scale[..., None],
+                       "bias": bias - jnp.einsum("...s,...sh->...h", shift, kernel)}
+    return new
+
+
+@flax.struct.dataclass
+class _Runner:
+    params: Any  # {"policy": GaussianPolicy params (on normalised obs), "value": critic params}
+    opt_state: Any
+    env_state: Any
+    t: jax.Array  # [N] steps into the current episode
+    ep_return: jax.Array  # [N] undiscounted return so far
+    obs_stats: ObsStats
+    key: jax.Array
+
+
+class _Batch(NamedTuple):
+    x: jax.Array  # [..., S] normalised observations
+    u: jax.Array  # [..., A] pre-squash actions
+    logp: jax.Array  # [...]
+    adv: jax.Array  # [...]
+    target: jax.Array  # [...]
+
+
+def _gaussian_logp(u, mean, log_std):
+    z = (u - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z**2 - log_std - 0.5 * _LOG_2PI, axis=-1)
+
+
+def _gae(rewards, values, next_values, terminal, end, gamma, lam):
+    """Advantages `[T, N]`: δ_t = r_t + γ V(s'_t)(1 − term_t) − V(s_t); A_t = δ_t + γλ(1 − end_t) A_{t+1}."""
+    deltas = rewards + gamma * next_values * (1.0 - terminal) - values
+
+    def back(carry, xs):
+        delta, e = xs
+        adv = delta + gamma * lam * (1.0 - e) * carry
+        return adv, adv
+
+    _, adv = jax.lax.scan(back, jnp.zeros_like(deltas[0]), (deltas, end), reverse=True)
+    return adv
+
+
+class _PPO:
+    """The pure pieces of one PPO run (static: task, config)."""
+
+    def __init__(self, task, config: PPOConfig):
+        self.task, self.config = task, config
+        self.policy = config.policy(task)
+        self.critic = _ValueMLP(config.value_hidden, config.activation)
+        self.episode_length = int(config.episode_length or task.max_episode_steps)
+        n_sgd = config.num_updates * config.num_epochs * config.num_minibatches
+        lr = optax.linear_schedule(config.learning_rate, 0.0, n_sgd) if config.anneal_lr else config.learning_rate
+        self.optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(lr, eps=1e-5))
+
+    def init_policy(self, key) -> dict:
+        """GaussianPolicy init with small mean and log-std heads (mean ≈ 0, log σ ≈ init_log_std everywhere)."""
+        params = self.policy.init(key)
+        params["mean"] = {"kernel": params["mean"]["kernel"] * 0.01, "bias": params["mean"]["bias"]}
+        params["log_std"] = {"kernel": params["log_std"]["kernel"] * 0.01,
+                             "bias": jnp.full_like(params["log_std"]["bias"], self.config.init_log_std)}
+        return params
+
+    def init(self, key) -> _Runner:
+        k_pi, k_v, k_env, k_run = jax.random.split(key, 4)
+        obs_dim = self.task.obs_dim
+        params = {"policy": self.init_policy(k_pi),
+                  "value": self.critic.init(k_v, jnp.zeros((obs_dim,), jnp.float32))}
+        env_state = jax.vmap(self.task.reset)(jax.random.split(k_env, self.config.num_envs))
+        n = self.config.num_envs
+        return _Runner(params, self.optimizer.init(params), env_state, jnp.zeros((n,), jnp.int32),
+                       jnp.zeros((n,), jnp.float32), ObsStats.create(obs_dim), k_run)
+
+    def _normalize(self, stats: ObsStats, obs):
+        if not self.config.normalize_observations:
+            return obs
+        return (obs - stats.mean) / stats.std
+
+    def export_policy(self, runner: _Runner) -> dict:
+        """The current actor as GaussianPolicy params on raw observations."""
+        params = runner.params["policy"]
+        if not self.config.normalize_observations:
+            return params
+        return fold_obs_normalizer(params, runner.obs_stats.mean, runner.obs_stats.std)
+
+    def _rollout(self, runner: _Runner, key):
+        """`unroll_length` vectorised env steps -> (runner', per-step arrays `[T, N, ...]`)."""
+        cfg, task = self.config, self.task
+        k_reset, k_steps = jax.random.split(key)
+        fresh = jax.vmap(task.reset)(jax.random.split(k_reset, cfg.num_envs))
+        pp, vp, stats = runner.params["policy"], runner.params["value"], runner.obs_stats
+
+        def step(carry, k):
+            env_state, t, ep_ret = carry
+            x = self._normalize(stats, env_state.obs)
+            mean, log_std = self.policy.apply(pp, x)
+            u = mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape, jnp.float32)
+            nxt = jax.vmap(task.step)(env_state, jnp.tanh(u))
+            reward = nxt.reward.astype(jnp.float32)
+            terminal = nxt.done.astype(jnp.float32) > 0.5
+            t1 = t + 1
+            end = terminal | (t1 >= self.episode_length)
+            ep_ret = ep_ret + reward
+            out = dict(x=x, u=u, logp=_gaussian_logp(u, mean, log_std), value=self.critic.apply(vp, x),
+                       reward=reward, terminal=terminal.astype(jnp.float32), end=end.astype(jnp.float32),
+                       next_obs=nxt.obs, finished=jnp.where(end, ep_ret, 0.0))
+            reset_to = jax.tree.map(lambda a, b: jnp.where(end.reshape(end.shape + (1,) * (a.ndim - 1)), a, b),
+                                    fresh, nxt)
+            return (reset_to, jnp.where(end, 0, t1), jnp.where(end, 0.0, ep_ret)), out
+
+        (env_state, t, ep_ret), traj = jax.lax.scan(
+            step, (runner.env_state, runner.t, runner.ep_return), jax.random.split(k_steps, cfg.unroll_length))
+        return runner.replace(env_state=env_state, t=t, ep_return=ep_ret), traj
+
+    def _loss(self, params, batch: _Batch):
+        cfg = self.config
+        mean, log_std = self.policy.apply(params["policy"], batch.x)
+        ratio = jnp.exp(_gaussian_logp(batch.u, mean, log_std) - batch.logp)
+        adv = (batch.adv - batch.adv.mean()) / (batch.adv.std() + 1e-8)
+        pg_loss = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1.0 - cfg.clip_eps, 1.0 + cfg.clip_eps) * adv))
+        v_loss = 0.5 * jnp.mean((self.critic.apply(params["value"], batch.x) - batch.target) ** 2)
+        entropy = jnp.mean(jnp.sum(log_std + 0.5 * (1.0 + _LOG_2PI), axis=-1))
+        return pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
+
+    def update(self, runner: _Runner, _):
+        """One PPO update -> (runner', (sum of finished episode returns, number finished))."""
+        cfg = self.config
+        key, k_roll, k_sgd = jax.random.split(runner.key, 3)
+        runner, traj = self._rollout(runner, k_roll)
+        vp = runner.params["value"]
+        next_values = self.critic.apply(vp, self._normalize(runner.obs_stats, traj["next_obs"]))
+        adv = _gae(traj["reward"] * cfg.reward_scale, traj["value"], next_values, traj["terminal"], traj["end"],
+                   cfg.gamma, cfg.gae_lambda)
+        batch = _Batch(traj["x"], traj["u"], traj["logp"], adv, adv + traj["value"])
+        flat = jax.tree.map(lambda a: a.reshape((cfg.steps_per_update,) + a.shape[2:]), batch)
+        grad_fn = jax.grad(self._loss)
+
+        def epoch(carry, k):
+            perm = jax.random.permutation(k, cfg.steps_per_update)
+            mbs = jax.tree.map(lambda a: a[perm].reshape((cfg.num_minibatches, -1) + a.shape[1:]), flat)
+
+            def sgd(c, mb):
+                params, opt_state = c
+                updates, opt_state = self.optimizer.update(grad_fn(params, mb), opt_state, params)
+                return (optax.apply_updates(params, updates), opt_state), None
+
+            return jax.lax.scan(sgd, carry, mbs)[0], None
+
+        (params, opt_state), _ = jax.lax.scan(epoch, (runner.params, runner.opt_state),
+                                              jax.random.split(k_sgd, cfg.num_epochs))
+        stats = runner.obs_stats.update(traj["next_obs"].reshape(-1, self.task.obs_dim)) \
+            if cfg.normalize_observations else runner.obs_stats
+        runner = runner.replace(params=params, opt_state=opt_state, obs_stats=stats, key=key)
+        return runner, (traj["finished"].sum(), traj["end"].sum())
+
+    def run_updates(self, runner: _Runner, n: int):
+        """`n` updates in one scan -> (runner', exported policy params, return sum, episode count)."""
+        runner, (ret_sum, n_done) = jax.lax.scan(self.update, runner, None, length=n)
+        return runner, self.export_policy(runner), ret_sum.sum(), n_done.sum()
+
+
+def train_ppo(task, config: PPOConfig, key, snapshot_every: int | None = None, progress: bool = True,
+              max_seconds: float | None = None, max_updates: int | None = None):
+    """Train a tanh-Gaussian actor on `task` with PPO.
+
+    Snapshots are taken at update 0 (the initial policy) and after every `snapshot_every` updates (default: 20
+    snapshots after init over `config.num_updates`); a last partial chunk runs if `snapshot_every` does not divide
+    `num_updates` (one extra compile). With `max_seconds`, training stops after the first chunk that ends past
+    that wall time (the log says how far it got); `max_updates` stops after that many updates, which replays a
+    time-capped run exactly (the learning-rate schedule always spans `config.num_updates`).
+
+    Returns `(params, snapshots, log)`: final GaussianPolicy params (raw obs), snapshots stacked `[K, ...]`
+    (`snapshots[-1]` = `params`), and a `PPOLog` of `[K]` arrays. `config.policy(task)` evaluates them.
+    """
+    n_updates = config.num_updates
+    snapshot_every = int(snapshot_every or max(1, n_updates // 20))
+    if snapshot_every < 1:
+        raise ValueError(f"snapshot_every must be >= 1, got {snapshot_every}")
+    if max_updates is not None and not 1 <= int(max_updates) <= n_updates:
+        raise ValueError(f"max_updates must be in [1, {n_updates}], got {max_updates}")
+    n_run = n_updates if max_updates is None else int(max_updates)
+    chunks = [snapshot_every] * (n_run // snapshot_every)
+    if n_run % snapshot_every:
+        chunks.append(n_run % snapshot_every)
+    ppo = _PPO(task, config)
+    runner = jax.jit(ppo.init)(key)
+    run_chunk = jax.jit(ppo.run_updates, static_argnums=1)
+    snapshots = [ppo.export_policy(runner)]
+    records = [(0, 0, float("nan"), 0, 0.0)]
+    start, done = time.perf_counter(), 0
+    bar = tqdm(total=n_run * config.steps_per_update, unit="step", unit_scale=True, disable=not progress,
+               desc=f"ppo {task.name}")
+    for n in chunks:
+        runner, snap, ret_sum, n_done = run_chunk(runner, n)
+        ret_sum, n_done = float(ret_sum), int(n_done)
+        done += n
+        mean_ret = ret_sum / n_done if n_done else float("nan")
+        snapshots.append(snap)
+        records.append((done, done * config.steps_per_update, mean_ret, n_done, time.perf_counter() - start))
+        bar.update(n * config.steps_per_update)
+        bar.set_postfix(ret=f"{mean_ret:.1f}", upd=f"{done}/{n_updates}")
+        if max_seconds is not None and time.perf_counter() - start > max_seconds and done < n_run:
+            break
+    bar.close()
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *snapshots)
+    cols = list(zip(*records))
+    log = PPOLog(np.array(cols[0], np.int64), np.array(cols[1], np.int64), np.array(cols[2], np.float64),
+                 np.array(cols[3], np.int64), np.array(cols[4], np.float64))
+    return snapshots[-1], stacked, log

@@ -1,0 +1,146 @@
+"""Suite: ladder / behavior selection, recipe checks, loading errors, and the committed pendulum suite."""
+
+import itertools
+import json
+import pathlib
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from stitch_jax.envs import load_suite, rollout_returns, select_ladder
+from stitch_jax.envs.suite import RECIPE_VERSION, SuiteRecipe, default_recipe, screen_candidates, select_behavior
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent / "experiments" / "suite"
+
+
+def _objective(values, idx, n):
+    return float(((values[idx] - np.linspace(values.min(), values.max(), n)) ** 2).sum())
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_ladder_monotone_distinct_with_min_max_endpoints(seed):
+    rng = np.random.default_rng(seed)
+    values = np.sort(rng.normal(size=40)).cumsum()[rng.permutation(40)]  # uneven spacing, shuffled
+    idx = select_ladder(values, n=10)
+    assert idx.shape == (10,) and len(set(idx.tolist())) == 10
+    assert np.all(np.diff(values[idx]) >= 0)
+    assert values[idx[0]] == values.min() and values[idx[-1]] == values.max()
+
+
+def test_ladder_recovers_an_even_grid():
+    grid = np.linspace(-1000.0, -150.0, 19)
+    perm = np.random.default_rng(0).permutation(19)
+    idx = select_ladder(grid[perm], n=10)
+    np.testing.assert_allclose(grid[perm][idx], grid[::2])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_ladder_is_the_optimal_increasing_choice(seed):
+    """Brute force over all subsets (endpoints fixed) of a small set: the DP attains the minimum objective."""
+    values = np.random.default_rng(10 + seed).exponential(size=9)
+    n = 5
+    lo, hi = int(np.argmin(values)), int(np.argmax(values))
+    middle = [i for i in range(9) if i not in (lo, hi)]
+    best = min(_objective(values, np.array(sorted([lo, *c, hi], key=lambda i: values[i])), n)
+               for c in itertools.combinations(middle, n - 2))
+    assert _objective(values, select_ladder(values, n), n) == pytest.approx(best, rel=1e-12)
+
+
+def test_ladder_and_behavior_reject_bad_input():
+    with pytest.raises(ValueError, match="finite"):
+        select_ladder([0.0, np.nan, 1.0], 2)
+    with pytest.raises(ValueError, match="n <= len"):
+        select_ladder(np.arange(5.0), 10)
+    with pytest.raises(ValueError, match="equal"):
+        select_ladder(np.ones(12), 10)
+    with pytest.raises(ValueError, match="fraction"):
+        select_behavior(np.arange(5.0), 1.5)
+
+
+def test_behavior_is_a_third_of_the_min_max_range():
+    values = np.array([-150.0, -1000.0, -800.0, -600.0, -200.0])  # target -1000 + 850/3 = -716.7
+    assert select_behavior(values) == 2
+    assert select_behavior(np.array([0.0, 1.0, 2.0, 3.0, 30.0])) == 3  # target 10: 3 is nearer than 30
+
+
+def test_screen_candidates_cover_every_level():
+    values = np.random.default_rng(3).normal(size=50).cumsum()
+    cands = screen_candidates(values, n=10, per_target=2)
+    assert np.all(np.diff(cands) > 0) and {np.argmin(values), np.argmax(values)} <= set(cands.tolist())
+    for level in np.linspace(values.min(), values.max(), 10):
+        nearest2 = np.argsort(np.abs(values - level), kind="stable")[:2]
+        assert set(nearest2.tolist()) <= set(cands.tolist())
+
+
+def test_screen_candidates_grow_until_ladder_and_behavior_fit():
+    values = np.concatenate([[0.0], 10.0 + 0.01 * np.arange(20)])  # one low value, a tight cluster high
+    cands = screen_candidates(values, n=10, per_target=1)
+    assert cands.size >= 11
+    assert screen_candidates(values[:11], n=10, per_target=1).size == 11
+
+
+def test_recipe_round_trip_and_validation():
+    recipe = default_recipe("pendulum")
+    assert SuiteRecipe.from_dict(json.loads(json.dumps(recipe.to_dict()))) == recipe
+    with pytest.raises(ValueError, match="recipe version"):
+        SuiteRecipe.from_dict({**recipe.to_dict(), "version": RECIPE_VERSION + 1})
+    with pytest.raises(ValueError, match="fewer than n_targets"):
+        SuiteRecipe("pendulum", ppo=recipe.ppo, snapshot_every=100)
+    with pytest.raises(ValueError, match="unknown task"):
+        default_recipe("cartpole")
+
+
+@pytest.fixture(scope="module")
+def suite():
+    return load_suite("pendulum", ROOT)
+
+
+def test_load_suite_names_missing_artifact(tmp_path):
+    shutil.copytree(ROOT / "pendulum", tmp_path / "pendulum")
+    (tmp_path / "pendulum" / "oracle.json").unlink()
+    with pytest.raises(FileNotFoundError, match="missing artifact.*oracle.json"):
+        load_suite("pendulum", tmp_path)
+    with pytest.raises(FileNotFoundError, match="no suite for task 'hopper'"):
+        load_suite("hopper", tmp_path)
+
+
+def test_load_suite_rejects_other_recipe_version(tmp_path):
+    shutil.copytree(ROOT / "pendulum", tmp_path / "pendulum")
+    path = tmp_path / "pendulum" / "recipe.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), "version": RECIPE_VERSION + 1}))
+    with pytest.raises(ValueError, match=f"recipe version {RECIPE_VERSION + 1}"):
+        load_suite("pendulum", tmp_path)
+
+
+def test_committed_pendulum_suite(suite):
+    assert suite.n_targets == 10
+    assert suite.policy.validate_params(suite.target_params, leading=(10,)) == (10,)
+    suite.policy.validate_params(suite.behavior_params)
+    assert suite.oracle["n"] >= 200 and suite.oracle["horizon"] == 200 and suite.oracle["gamma"] == 0.99
+    assert np.all(np.diff(suite.oracle_values) > 0), suite.oracle_values
+    assert suite.oracle_values[0] < suite.behavior_value < suite.oracle_values[-1]
+    assert len(set(suite.oracle["snapshots"])) == 10
+    assert (ROOT / "pendulum" / "README.md").exists()
+    size = sum(f.stat().st_size for f in (ROOT / "pendulum").rglob("*") if f.is_file())
+    assert size < 10 * 2**20
+
+
+def test_committed_oracle_agrees_with_fresh_rollouts(suite):
+    """Worst and best targets, 64 fresh rollouts with another key: within 5 combined standard errors."""
+    ends = jax.tree.map(lambda x: x[jnp.array([0, 9])], suite.target_params)
+    fresh = np.asarray(rollout_returns(suite.task, suite.policy, ends, jax.random.PRNGKey(123), 64))
+    stored = suite.oracle_values[[0, 9]]
+    se = np.hypot(suite.oracle_se[[0, 9]], fresh.std(1) / np.sqrt(64))
+    assert np.all(np.abs(fresh.mean(1) - stored) < 5 * se), (fresh.mean(1), stored, se)
+
+
+def test_suite_dataset_is_deterministic(suite):
+    a = suite.dataset(n_transitions=400)
+    b = suite.dataset(n_transitions=400)
+    assert len(a) == 400 and a.obs_dim == 3 and a.act_dim == 1
+    np.testing.assert_array_equal(a.observations, b.observations)
+    np.testing.assert_array_equal(a.actions, b.actions)
+    assert np.asarray(a.timeouts).sum() == 2  # episodes of 200 steps
