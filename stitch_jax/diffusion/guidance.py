@@ -1,0 +1,150 @@
+"""Policy guidance of the reverse diffusion process (spec §3).
+
+At every denoising step the posterior mean m = U(μθ(x_t, t)) of x_{t-1}, mapped to raw (unnormalised) units, is
+moved along the target policy's score and, optionally, against the behavior policy's score:
+
+    gp = ∇ₐ log π(a|s),  gb = ∇ₐ log β(a|s)              (at (s, a) = rows of m; states held constant)
+    normalize_grad and not clamp:  g ← g / (‖g‖₂ over action dims of that row + 1e-6)   (for gp and gb)
+    use_neg_grad:
+        normalize_grad and clamp:  guide = clip(gp, ±l_inf) − clip(ratio·gb, ±l_inf)
+        normalize_grad, no clamp:  guide = gp − ratio·gb
+        normalize_grad off:        guide = gp − gb          (ratio is ignored, as in the reference)
+    no neg grad:
+        guide = clip(gp, ±l_inf) if (normalize_grad and clamp) else gp
+    guide ← action_scale · (½(1 + cos(π(D − t)/D)) if adaptive else 1) · guide
+    actions ← actions + guide;  row 0's state ← conditioning state
+
+repeated `k_guide` times, both scores recomputed at the updated m each time. The guide is applied in raw action
+units at every step including the last (t = 0), with no variance scaling.
+
+The `ratio`-ignored-without-normalisation quirk is the reference's behaviour and is kept so that its numbers can
+be reproduced. So is the order of operations in the clamp branch (the ratio is applied before clipping).
+
+One deliberate difference, behind a switch: with `condition_first=True` (default) the conditioning state is
+imposed on m *before* the first score evaluation, so row 0's action is guided by the policies at the true state
+s_0. The reference (`condition_first=False`) evaluates the first repetition at the un-inpainted posterior mean,
+whose row-0 state is not s_0.
+"""
+
+import math
+from typing import Callable
+
+import jax.numpy as jnp
+from flax import struct
+
+Score = Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray]
+"""`score(obs [..., S], act [..., A]) -> ∇ₐ log π(act | obs) [..., A]`."""
+
+
+@struct.dataclass
+class GuidanceConfig:
+    """Guidance hyperparameters. Numbers are traced (sweeps don't recompile); switches are static.
+
+    `k_guide = 0` disables guidance (plain conditional sampling; the scores are never evaluated).
+    """
+
+    action_scale: float = 0.5
+    ratio: float = 0.5
+    use_neg_grad: bool = struct.field(pytree_node=False, default=True)
+    normalize_grad: bool = struct.field(pytree_node=False, default=True)
+    clamp: bool = struct.field(pytree_node=False, default=True)
+    l_inf: float = 1.0
+    k_guide: int = struct.field(pytree_node=False, default=1)
+    adaptive: bool = struct.field(pytree_node=False, default=False)
+    condition_first: bool = struct.field(pytree_node=False, default=True)
+
+    def __post_init__(self):
+        for name in ("use_neg_grad", "normalize_grad", "clamp", "adaptive", "condition_first"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"GuidanceConfig.{name} must be a bool, got {getattr(self, name)!r}")
+        if isinstance(self.k_guide, bool) or not isinstance(self.k_guide, int) or self.k_guide < 0:
+            raise ValueError(f"GuidanceConfig.k_guide must be an int >= 0, got {self.k_guide!r}")
+        for name in ("action_scale", "ratio", "l_inf"):
+            value = getattr(self, name)
+            if isinstance(value, (int, float)) and not math.isfinite(value):
+                raise ValueError(f"GuidanceConfig.{name} must be finite, got {value!r}")
+        if isinstance(self.l_inf, (int, float)) and self.clamp and self.normalize_grad and self.l_inf <= 0:
+            raise ValueError(f"GuidanceConfig.l_inf must be > 0 when clamping, got {self.l_inf!r}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.k_guide > 0
+
+    @classmethod
+    def d4rl(cls, **overrides) -> "GuidanceConfig":
+        """Reference D4RL settings (hopper/walker/cheetah): scale 0.5, ratio 0.5, negative guidance, clamp ±1."""
+        return cls(**{**dict(action_scale=0.5, ratio=0.5, l_inf=1.0, use_neg_grad=True, normalize_grad=True,
+                             clamp=True, k_guide=1, adaptive=False), **overrides})
+
+    @classmethod
+    def pendulum(cls, **overrides) -> "GuidanceConfig":
+        """Reference pendulum settings: scale 0.1, no negative guidance, unit-norm rows (no clamp)."""
+        return cls(**{**dict(action_scale=0.1, ratio=1.0, use_neg_grad=False, normalize_grad=True, clamp=False,
+                             k_guide=1, adaptive=False), **overrides})
+
+    @classmethod
+    def acrobot(cls, **overrides) -> "GuidanceConfig":
+        """Reference acrobot settings: scale 0.5, negative guidance with ratio 1, unit-norm rows (no clamp)."""
+        return cls(**{**dict(action_scale=0.5, ratio=1.0, use_neg_grad=True, normalize_grad=True, clamp=False,
+                             k_guide=1, adaptive=False), **overrides})
+
+    @classmethod
+    def unguided(cls) -> "GuidanceConfig":
+        """No guidance: the reverse process samples the behavior data distribution."""
+        return cls(action_scale=0.0, ratio=0.0, k_guide=0, use_neg_grad=False)
+
+
+def adaptive_factor(t, n_steps: int):
+    """Cosine step-size factor ½(1 + cos(π(D − t)/D)): ≈1 at t = D−1, 0 at t = 0."""
+    return 0.5 * (1.0 + jnp.cos(jnp.pi * (n_steps - t) / n_steps))
+
+
+def _unit_rows(g):
+    return g / (jnp.linalg.norm(g, axis=-1, keepdims=True) + 1e-6)
+
+
+def guide_direction(guidance: GuidanceConfig, states, actions, target_score: Score,
+                    behavior_score: Score | None):
+    """One guidance vector, `action_scale` included and the adaptive factor not: `[..., A]` raw action units.
+
+    states [..., S], actions [..., A] (raw); `behavior_score` is only called when `use_neg_grad`.
+    """
+    g = guidance
+    gp = target_score(states, actions)
+    if g.normalize_grad and not g.clamp:
+        gp = _unit_rows(gp)
+    if g.use_neg_grad:
+        if behavior_score is None:
+            raise ValueError("GuidanceConfig.use_neg_grad=True needs a behavior_score")
+        gb = behavior_score(states, actions)
+        if g.normalize_grad and g.clamp:
+            guide = jnp.clip(gp, -g.l_inf, g.l_inf) - jnp.clip(g.ratio * gb, -g.l_inf, g.l_inf)
+        elif g.normalize_grad:
+            guide = gp - g.ratio * _unit_rows(gb)
+        else:
+            guide = gp - gb
+    elif g.normalize_grad and g.clamp:
+        guide = jnp.clip(gp, -g.l_inf, g.l_inf)
+    else:
+        guide = gp
+    return g.action_scale * guide
+
+
+def guide_actions(guidance: GuidanceConfig, m, cond_states, obs_dim: int, target_score: Score,
+                  behavior_score: Score | None, t, n_steps: int):
+    """Guide a posterior mean. m [n, T, S+A] raw, cond_states [n, S] raw, t the (traced) step index.
+
+    Returns m with guided actions and row 0's state set to `cond_states`. With `k_guide = 0` only the
+    conditioning is imposed.
+    """
+    def condition(x):
+        return x.at[:, 0, :obs_dim].set(cond_states)
+
+    if guidance.condition_first:
+        m = condition(m)
+    scale = adaptive_factor(t, n_steps) if guidance.adaptive else 1.0
+    for _ in range(guidance.k_guide):
+        states, actions = m[..., :obs_dim], m[..., obs_dim:]
+        guide = scale * guide_direction(guidance, states, actions, target_score, behavior_score)
+        m = condition(jnp.concatenate([states, actions + guide], axis=-1))
+    return condition(m)

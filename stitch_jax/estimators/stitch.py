@@ -1,0 +1,311 @@
+"""STITCH-OPE: off-policy values from guided, stitched diffusion rollouts scored by a reward model (spec §3–4).
+
+For each target policy and trial, `n_samples` initial states are drawn (the task's reset distribution when a
+task is given, else the dataset's episode-start states), `stitch` generates rollouts of T_gen rows guided by the
+target policy's score (and, with negative guidance, against the behavior policy's score), and the value is the
+mean over samples of Σ_{t<T_gen} γᵗ r̂(s_t, a_t) over alive rows (`stitch_jax.diffusion.stitch` defines alive;
+`returns="reference"` reproduces the official code's sum, which drops the transition into termination and the
+last step).
+
+All target policies × trials run in one jitted, vmapped call, compiled once per (trials, P) and cached on the
+instance. Trial k uses `fold_in(key, k)` and policy p within it `fold_in(trial_key, p)`, so a trial's values do
+not depend on how many trials or policies are evaluated with it.
+
+Assumptions: the behavior policy is known (or behavior-cloned by `fit`) and only its score is used; target
+policies need a score (`stitch_jax.policies.score` mode "autodiff" needs a density, "reference" only a mean
+action, "diffusion" a DiffusionPolicy); the reward is learned from the dataset unless a true reward is given;
+termination uses the task's predicate on generated raw states (none without a task or `is_terminal`).
+"""
+
+import os
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from stitch_jax.diffusion.guidance import GuidanceConfig
+from stitch_jax.diffusion.stitch import Rollouts, discounted_returns, stitch
+from stitch_jax.estimators.base import check_trials, num_policies
+from stitch_jax.policies.scores import MODES, score
+
+RETURNS = ("full", "reference")
+
+
+def _partition(tree):
+    """Split a pytree into its array leaves (traced jit arguments) and a rebuild function closing over the rest."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    is_array = [isinstance(leaf, (jax.Array, np.ndarray)) for leaf in leaves]
+    arrays = [leaf for leaf, a in zip(leaves, is_array) if a]
+    static = [None if a else leaf for leaf, a in zip(leaves, is_array)]
+
+    def rebuild(dynamic):
+        it = iter(dynamic)
+        return jax.tree_util.tree_unflatten(treedef, [next(it) if a else s for a, s in zip(is_array, static)])
+
+    return arrays, rebuild
+
+
+def _as_key(key):
+    key = jnp.asarray(key)
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    if key.shape != (2,) or key.dtype != jnp.uint32:
+        raise TypeError(f"key must be a jax.random.PRNGKey (uint32 [2]), got dtype {key.dtype} shape {key.shape}")
+    return key
+
+
+def _as_reward(reward):
+    if callable(getattr(reward, "predict", None)):
+        return reward
+    if callable(reward):
+        from stitch_jax.reward import TrueReward
+
+        return TrueReward(reward)
+    raise TypeError(f"reward must have a predict(obs, act) method or be a function fn(obs, act); got "
+                    f"{type(reward).__name__}")
+
+
+def first_nonfinite_step(rollouts: Rollouts, rewards):
+    """First step index with a non-finite state, action or counted reward in any sample, else T_gen.
+
+    Checks alive rows and the row of termination (its state is generated too); `[N, T_gen]` inputs -> int32 [].
+    """
+    alive = rollouts.alive
+    checked = jnp.concatenate([jnp.ones_like(alive[:, :1]), alive[:, :-1]], axis=1) | alive
+    finite = (jnp.isfinite(rollouts.states).all(-1) & jnp.isfinite(rollouts.actions).all(-1)
+              & (jnp.isfinite(rewards) | ~alive))
+    bad = checked & ~finite
+    T_gen = alive.shape[1]
+    steps = jnp.where(bad.any(axis=1), jnp.argmax(bad, axis=1), T_gen)
+    return jnp.min(steps).astype(jnp.int32)
+
+
+class StitchOPE:
+    """STITCH-OPE estimator for stacked target policies of one architecture (see the module doc).
+
+    diffusion: a TrainedDiffusion. reward: anything with `predict(obs [..., S], act [..., A]) -> [...]` (RewardModel,
+    TrueReward) or a function `fn(obs, act)`. target_policy: the static policy object (policy protocol).
+    behavior: `(policy, params)`, needed when `guidance.use_neg_grad`. guidance: GuidanceConfig (default the
+    reference D4RL settings). T_gen (default: the task's horizon), n_samples rollouts per policy and trial, gamma
+    (default: the task's, else 0.99). score_mode: "autodiff" (true log-density gradient), "reference" (mean
+    action − a) or "diffusion", for the target; behavior_score_mode defaults to the same. task: a TaskSpec
+    (initial states from `task.reset`, termination from `task.is_terminal`). init_states `[M, S]`: the pool of
+    initial states used when there is no task (e.g. dataset episode starts). is_terminal overrides the task's.
+    returns: "full" (count the transition into termination) or "reference". unroll: unroll of the denoising
+    scan (performance only).
+
+    Settings are fixed at construction, except `guidance` and `gamma`, which are passed to the compiled program
+    on every call: a new `gamma` or new guidance numbers reuse it, new guidance switches compile a new one.
+    Memory: each chunk draws its noise at once, [D+1, trials·P·n_samples, T, S+A] float32.
+    """
+
+    name = "stitch"
+
+    def __init__(self, diffusion, reward, target_policy, *, behavior=None, guidance: GuidanceConfig | None = None,
+                 T_gen: int | None = None, n_samples: int = 50, gamma: float | None = None,
+                 score_mode: str = "autodiff", behavior_score_mode: str | None = None, task=None,
+                 init_states=None, is_terminal: Callable | None = None, returns: str = "full", unroll: int = 1):
+        S, A = diffusion.obs_dim, diffusion.act_dim
+        self.guidance = GuidanceConfig.d4rl() if guidance is None else guidance
+        if not isinstance(self.guidance, GuidanceConfig):
+            raise TypeError(f"guidance must be a GuidanceConfig, got {type(self.guidance).__name__}")
+        for who, policy in (("target_policy", target_policy), ("behavior policy", behavior and behavior[0])):
+            if policy is not None and (policy.obs_dim, policy.act_dim) != (S, A):
+                raise ValueError(f"{who} has obs_dim/act_dim {(policy.obs_dim, policy.act_dim)}, the diffusion "
+                                 f"model {(S, A)}")
+        if self.guidance.use_neg_grad and behavior is None:
+            raise ValueError("negative guidance (guidance.use_neg_grad) needs behavior=(policy, params)")
+        if behavior is not None and callable(getattr(behavior[0], "validate_params", None)):
+            behavior[0].validate_params(behavior[1])
+        behavior_score_mode = score_mode if behavior_score_mode is None else behavior_score_mode
+        for mode in (score_mode, behavior_score_mode):
+            if mode not in MODES:
+                raise ValueError(f"unknown score mode {mode!r}; expected one of {MODES}")
+        if returns not in RETURNS:
+            raise ValueError(f"returns must be one of {RETURNS}, got {returns!r}")
+        if task is not None and (task.obs_dim, task.act_dim) != (S, A):
+            raise ValueError(f"task {task.name!r} has obs_dim/act_dim {(task.obs_dim, task.act_dim)}, the diffusion "
+                             f"model {(S, A)}")
+        T_gen = T_gen if T_gen is not None else (task.horizon if task is not None else None)
+        if isinstance(T_gen, bool) or not isinstance(T_gen, (int, np.integer)) or T_gen < 1:
+            raise ValueError(f"T_gen must be a positive int (or given by the task's horizon), got {T_gen!r}")
+        if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
+            raise ValueError(f"n_samples must be a positive int, got {n_samples!r}")
+        gamma = gamma if gamma is not None else (task.gamma if task is not None else 0.99)
+        if not 0.0 < float(gamma) <= 1.0:
+            raise ValueError(f"gamma must lie in (0, 1], got {gamma!r}")
+        if task is None:
+            if init_states is None:
+                raise ValueError("StitchOPE needs a task (reset distribution) or init_states [M, S]")
+            init_states = np.asarray(init_states, np.float32)
+            if init_states.ndim != 2 or init_states.shape[0] < 1 or init_states.shape[1] != S:
+                raise ValueError(f"init_states must have shape [M, {S}] (obs_dim of the diffusion model), got "
+                                 f"{init_states.shape}")
+            if not np.isfinite(init_states).all():
+                raise ValueError(f"init_states has a non-finite value in row "
+                                 f"{int(np.argmax(~np.isfinite(init_states).all(1)))}")
+        elif init_states is not None:
+            raise ValueError("give either a task (initial states from task.reset) or init_states, not both")
+
+        self.diffusion, self.reward, self.target_policy = diffusion, _as_reward(reward), target_policy
+        self.behavior = behavior
+        self.T_gen, self.n_samples, self.gamma = int(T_gen), int(n_samples), float(gamma)
+        self.score_mode, self.behavior_score_mode = score_mode, behavior_score_mode
+        self.task, self.returns, self.unroll = task, returns, int(unroll)
+        self.init_states = None if init_states is None else jnp.asarray(init_states)
+        self.is_terminal = is_terminal if is_terminal is not None else (task.is_terminal if task else None)
+
+        models = (self.diffusion, self.reward, None if behavior is None else behavior[1], self.init_states)
+        self._model_arrays, self._rebuild_models = _partition(models)
+        self._run = jax.jit(self._values_and_checks)
+        self._rollouts = jax.jit(self._sample_rollouts)
+        self._compiled = {}
+
+    # ------------------------------------------------------------------ construction from data
+    @classmethod
+    def fit(cls, transitions, target_policy, key, *, diffusion, reward=None, behavior=None, task=None,
+            guidance: GuidanceConfig | None = None, progress: bool = True, reward_kwargs: dict | None = None,
+            bc_kwargs: dict | None = None, **kwargs) -> "StitchOPE":
+        """Fit what is missing from `transitions` and build the estimator.
+
+        diffusion: a TrainedDiffusion, a run directory (latest checkpoint, `load_trained_diffusion`) or a
+        DiffusionConfig (trained here with `train_diffusion`). reward: None (fit a RewardModel), "true"
+        (the task's `true_reward`), or a reward object / function. behavior: `(policy, params)` or None
+        (behavior cloning with `fit_behavior_cloning`, only when negative guidance needs it). Without a task,
+        initial states are the dataset's episode-start observations. Other keywords go to `StitchOPE(...)`.
+        """
+        from stitch_jax.diffusion.config import DiffusionConfig
+        from stitch_jax.diffusion.train import load_trained_diffusion, train_diffusion
+
+        k_diff, k_reward, k_bc = jax.random.split(_as_key(key), 3)
+        if isinstance(diffusion, (str, os.PathLike)):
+            diffusion = load_trained_diffusion(diffusion)
+        elif isinstance(diffusion, DiffusionConfig):
+            diffusion = train_diffusion(diffusion, transitions, k_diff, progress=progress)
+        if not all(hasattr(diffusion, name) for name in ("obs_dim", "act_dim", "config", "params")):
+            raise TypeError(f"diffusion must be a TrainedDiffusion, a run directory or a DiffusionConfig; got "
+                            f"{type(diffusion).__name__}")
+        if (diffusion.obs_dim, diffusion.act_dim) != (transitions.obs_dim, transitions.act_dim):
+            raise ValueError(f"diffusion model dims {(diffusion.obs_dim, diffusion.act_dim)} do not match the "
+                             f"transitions {(transitions.obs_dim, transitions.act_dim)}")
+        if reward is None:
+            from stitch_jax.reward import RewardModel
+
+            reward = RewardModel.fit(transitions, k_reward, progress=progress, **(reward_kwargs or {}))
+        elif isinstance(reward, str):
+            if reward != "true" or task is None or task.true_reward is None:
+                raise ValueError(f"reward={reward!r}: only 'true' is known, and it needs a task with a true_reward")
+            reward = task.true_reward
+        guidance = GuidanceConfig.d4rl() if guidance is None else guidance
+        if behavior is None and guidance.use_neg_grad:
+            from stitch_jax.policies.bc import fit_behavior_cloning
+
+            behavior = fit_behavior_cloning(transitions, k_bc, progress=progress, **(bc_kwargs or {}))
+        if task is None:
+            kwargs.setdefault("init_states", transitions.observations[transitions.episode_starts()])
+        return cls(diffusion, reward, target_policy, behavior=behavior, guidance=guidance, task=task, **kwargs)
+
+    # ------------------------------------------------------------------ the jitted program
+    def _one(self, models, guidance, gamma, params, key):
+        """Per-sample returns [N], first non-finite step [] and rollouts of one target policy and trial key."""
+        diffusion, reward, behavior_params, pool = self._rebuild_models(models)
+        k_init, k_stitch = jax.random.split(key)
+        if self.task is not None:
+            init = jax.vmap(self.task.reset)(jax.random.split(k_init, self.n_samples)).obs
+        else:
+            init = pool[jax.random.randint(k_init, (self.n_samples,), 0, pool.shape[0])]
+
+        def target_score(obs, act):
+            return score(self.target_policy, params, obs, act, mode=self.score_mode)
+
+        behavior_score = None
+        if self.behavior is not None:
+            def behavior_score(obs, act):
+                return score(self.behavior[0], behavior_params, obs, act, mode=self.behavior_score_mode)
+
+        rollouts = stitch(diffusion, init, k_stitch, self.T_gen, target_score, behavior_score, guidance,
+                          self.is_terminal, unroll=self.unroll)
+        rewards = reward.predict(rollouts.states, rollouts.actions)
+        returns = discounted_returns(rewards, rollouts.alive, gamma, reference=self.returns == "reference")
+        return returns, first_nonfinite_step(rollouts, rewards), rollouts
+
+    def _all(self, models, guidance, gamma, target_params, trial_keys):
+        """Every (trial, policy) pair in one flat vmap (one batch axis compiles faster than nested vmaps).
+
+        trial_keys [K] -> outputs of `_one` with leading axes [K, P]; pair (k, p) uses fold_in(trial_keys[k], p).
+        """
+        K = trial_keys.shape[0]
+        P = jax.tree_util.tree_leaves(target_params)[0].shape[0]
+        keys = jax.vmap(lambda k: jax.vmap(jax.random.fold_in, (None, 0))(k, jnp.arange(P)))(trial_keys)
+        params = jax.tree_util.tree_map(
+            lambda x: jnp.broadcast_to(x[None], (K,) + x.shape).reshape((K * P,) + x.shape[1:]), target_params)
+        out = jax.vmap(self._one, (None, None, None, 0, 0))(models, guidance, gamma, params,
+                                                            keys.reshape((K * P,) + keys.shape[2:]))
+        return jax.tree_util.tree_map(lambda x: x.reshape((K, P) + x.shape[1:]), out)
+
+    def _values_and_checks(self, models, guidance, gamma, target_params, trial_keys):
+        """-> per-sample returns [K, P, N], first non-finite step [K, P]."""
+        returns, first_bad, _ = self._all(models, guidance, gamma, target_params, trial_keys)
+        return returns, first_bad
+
+    def _sample_rollouts(self, models, guidance, gamma, target_params, trial_key):
+        rollouts = self._all(models, guidance, gamma, target_params, trial_key[None])[2]
+        return jax.tree_util.tree_map(lambda x: x[0], rollouts)
+
+    # ------------------------------------------------------------------ public API
+    def _args(self, target_params, key, trials):
+        trials = check_trials(trials)
+        num_policies(self.target_policy, target_params)
+        target_params = jax.tree_util.tree_map(jnp.asarray, target_params)
+        trial_keys = jax.vmap(jax.random.fold_in, (None, 0))(_as_key(key), jnp.arange(trials))
+        return (self._model_arrays, self._guidance_arg(), jnp.float32(self.gamma), target_params, trial_keys)
+
+    def _guidance_arg(self):
+        """Guidance numbers as float32 arrays, so Python floats and arrays hit the same compiled program."""
+        return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), self.guidance)
+
+    def _executable(self, args):
+        signature = jax.tree_util.tree_structure(args), tuple(
+            (np.shape(x), jnp.result_type(x)) for x in jax.tree_util.tree_leaves(args))
+        if signature not in self._compiled:
+            self._compiled[signature] = self._run.lower(*args).compile()
+        return self._compiled[signature]
+
+    def compile(self, target_params, trials: int = 1) -> float:
+        """Compile the estimate program for these target-param shapes and `trials`; returns seconds taken.
+
+        Later `estimate` calls with the same shapes reuse it (no tracing, no compilation).
+        """
+        args = self._args(target_params, jax.random.PRNGKey(0), trials)
+        started = time.perf_counter()
+        self._executable(args)
+        return time.perf_counter() - started
+
+    def estimate_samples(self, target_params, key, trials: int = 1) -> np.ndarray:
+        """Per-sample discounted returns `[trials, P, n_samples]` (for standard errors); see `estimate`."""
+        args = self._args(target_params, key, trials)
+        returns, first_bad = jax.device_get(self._executable(args)(*args))
+        bad = np.argwhere(first_bad < self.T_gen)
+        if bad.size:
+            trial, policy = (int(i) for i in bad[0])
+            raise ValueError(
+                f"non-finite value (NaN/inf) in the rollouts of target policy {policy} (trial {trial}) at step "
+                f"{int(first_bad[trial, policy])}; {len(bad)} (trial, policy) pairs affected")
+        return np.asarray(returns)
+
+    def estimate(self, target_params, key, trials: int = 1) -> np.ndarray:
+        """Values `[trials, P]`: the mean over `n_samples` stitched rollouts of each target policy and trial.
+
+        target_params: one params pytree for `target_policy` with a leading axis [P, ...]. Wrong shapes, or a
+        non-finite value in a rollout (reported with the policy index and first step), raise ValueError.
+        """
+        return self.estimate_samples(target_params, key, trials).mean(axis=-1)
+
+    def rollouts(self, target_params, key) -> Rollouts:
+        """The rollouts of one trial (trial index 0 of `estimate` with the same key): arrays `[P, N, T_gen, ...]`."""
+        num_policies(self.target_policy, target_params)
+        trial_key = jax.random.fold_in(_as_key(key), 0)
+        return self._rollouts(self._model_arrays, self._guidance_arg(), jnp.float32(self.gamma),
+                              jax.tree_util.tree_map(jnp.asarray, target_params), trial_key)

@@ -1,0 +1,233 @@
+"""Guided chunk sampler and stitching, with an analytic denoiser (no trained network).
+
+The data distribution is Gaussian with independent entries, x0[t, c] ~ N(mu0[c], s0[c]²) in normalised units, so
+the optimal denoiser is closed form: E[ε | x_t] = b (x_t − a mu0) / (a² s0² + b²) with a = √ᾱ_t, b = √(1−ᾱ_t).
+The DDPM reverse chain is then linear-Gaussian and its exact output mean / variance follow a scalar recursion.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from stitch_jax.data.normalize import Normalizer
+from stitch_jax.diffusion.guidance import GuidanceConfig
+from stitch_jax.diffusion.sampler import sample_chunk
+from stitch_jax.diffusion.schedule import cosine_schedule
+from stitch_jax.diffusion.stitch import Rollouts, discounted_returns, num_chunks, stitch
+
+S, A = 2, 1
+MU0 = np.array([0.5, -0.3, 0.2], np.float32)  # normalised data mean per column
+S0 = np.array([0.7, 0.4, 0.9], np.float32)  # normalised data std per column
+NORM = Normalizer(mean=jnp.array([1.0, -1.0, 2.0]), std=jnp.array([2.0, 0.5, 3.0]))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Config:
+    horizon: int
+    n_diffusion_steps: int
+    predict_epsilon: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class GaussianDenoiser:
+    """`apply(params, x [B,T,C], t [B]) -> ε̂ or x̂₀` of the Gaussian data distribution (params: abar, mu0, s0)."""
+
+    predict_epsilon: bool
+
+    def apply(self, params, x, t):
+        abar = params["abar"][t][:, None, None]
+        a, b = jnp.sqrt(abar), jnp.sqrt(1.0 - abar)
+        var = a**2 * params["s0"] ** 2 + b**2
+        r = x - a * params["mu0"]
+        return b * r / var if self.predict_epsilon else params["mu0"] + a * params["s0"] ** 2 * r / var
+
+
+@struct.dataclass
+class AnalyticDiffusion:
+    """Stands in for a TrainedDiffusion: the same fields, with the analytic denoiser as `model`."""
+
+    params: dict
+    schedule: object
+    normalizer: Normalizer
+    config: _Config = struct.field(pytree_node=False)
+    obs_dim: int = struct.field(pytree_node=False)
+    act_dim: int = struct.field(pytree_node=False)
+
+    @property
+    def model(self):
+        return GaussianDenoiser(self.config.predict_epsilon)
+
+
+def make_diffusion(T=4, D=32, predict_epsilon=True):
+    schedule = cosine_schedule(D)
+    params = dict(abar=schedule.alphas_cumprod, mu0=jnp.asarray(MU0), s0=jnp.asarray(S0))
+    return AnalyticDiffusion(params=params, schedule=schedule, normalizer=NORM,
+                             config=_Config(T, D, predict_epsilon), obs_dim=S, act_dim=A)
+
+
+def exact_moments(D):
+    """Mean and std (normalised) of the unconditioned entries after the D-step reverse chain, per column."""
+    sch = {k: np.asarray(v, np.float64) for k, v in vars(cosine_schedule(D)).items()}
+    m, v = np.zeros(3), np.ones(3)
+    mu0, s0 = MU0.astype(np.float64), S0.astype(np.float64)
+    for t in range(D - 1, -1, -1):
+        a = np.sqrt(sch["alphas_cumprod"][t])
+        var = a**2 * s0**2 + 1 - a**2
+        c1, c2 = sch["posterior_mean_coef1"][t], sch["posterior_mean_coef2"][t]
+        gain = c1 * a * s0**2 / var + c2
+        m = gain * m + c1 * mu0 * (1 - a**2 * s0**2 / var)
+        v = gain**2 * v + (np.exp(sch["posterior_log_variance_clipped"][t]) if t > 0 else 0.0)
+    return m, np.sqrt(v)
+
+
+def unit_gaussian_score(mean):
+    return lambda obs, act: jnp.broadcast_to(jnp.asarray(mean, jnp.float32), act.shape) - act
+
+
+sample = jax.jit(sample_chunk, static_argnums=(3, 4))
+
+
+def test_unguided_reproduces_exact_gaussian_moments_in_both_prediction_modes():
+    n, D = 2000, 32
+    cond = jnp.asarray(np.random.default_rng(0).normal(0, 1, (n, S)), jnp.float32)
+    key = jax.random.PRNGKey(0)
+    x_eps = sample(make_diffusion(D=D), cond, key, None, None, GuidanceConfig.unguided())
+    x_x0 = sample(make_diffusion(D=D, predict_epsilon=False), cond, key, None, None, GuidanceConfig.unguided())
+    np.testing.assert_allclose(x_eps, x_x0, atol=2e-4)  # x̂₀ = E[x0|x_t] either way
+    z = np.asarray(NORM.normalize(x_eps))[:, 1:].reshape(-1, 3)  # rows 1.. are unconditioned
+    mean, std = exact_moments(D)
+    np.testing.assert_allclose(z.mean(0), mean, atol=0.03)
+    np.testing.assert_allclose(z.std(0), std, rtol=0.03)
+    np.testing.assert_allclose(mean, MU0, atol=1e-3)  # the exact chain has the data mean ...
+    np.testing.assert_allclose(std, S0, rtol=0.15)  # ... and nearly its std (DDPM posterior variance, D=32)
+    a0 = np.asarray(NORM.normalize(x_eps))[:, 0, S:]  # row 0's action is free
+    np.testing.assert_allclose(a0.mean(), mean[S], atol=0.06)
+
+
+def test_shapes_inpainting_exact_and_determinism():
+    n = 2000  # the shapes of the test above: no new compile
+    cond = jnp.asarray(np.random.default_rng(1).normal(3, 2, (n, S)), jnp.float32)
+    diff = make_diffusion()
+    key = jax.random.PRNGKey(3)
+    x = sample(diff, cond, key, None, None, GuidanceConfig.unguided())
+    assert x.shape == (n, 4, S + A) and x.dtype == jnp.float32
+    np.testing.assert_array_equal(x[:, 0, :S], cond)
+    np.testing.assert_array_equal(x, sample(diff, cond, key, None, None, GuidanceConfig.unguided()))
+    assert not np.allclose(x[:, 1:], sample(diff, cond, jax.random.PRNGKey(4), None, None,
+                                             GuidanceConfig.unguided())[:, 1:])
+
+
+def test_guidance_shifts_actions_towards_target_and_away_from_behavior():
+    n = 256
+    cond = jnp.zeros((n, S))
+    diff = make_diffusion(D=16)
+    key = jax.random.PRNGKey(5)
+    data_mean = float(NORM.unnormalize(jnp.asarray(MU0))[S])  # raw action mean of the data (= behavior)
+    target, behavior = unit_gaussian_score(data_mean + 3.0), unit_gaussian_score(data_mean)
+
+    def mean_action(**numbers):  # only traced numbers change: one compiled program
+        return float(sample(diff, cond, key, target, behavior, GuidanceConfig.d4rl(**numbers))[..., S:].mean())
+
+    plain = mean_action(action_scale=0.0)
+    towards = mean_action(ratio=0.0)  # clamp branch with ratio 0: target guidance only
+    both = mean_action()
+    assert abs(plain - data_mean) < 0.4  # 4.5 standard errors
+    assert towards > plain + 0.5
+    assert both > towards + 0.1
+
+
+def test_guide_is_added_at_the_last_step_without_noise():
+    n = 64
+    cond = jnp.zeros((n, S))
+    diff = make_diffusion(D=1)
+    key = jax.random.PRNGKey(6)
+    m_pi, m_beta = 4.0, -1.0
+    scores = (unit_gaussian_score(m_pi), unit_gaussian_score(m_beta))
+    plain = sample(diff, cond, key, *scores, GuidanceConfig.d4rl(action_scale=0.0))
+    guided = sample(diff, cond, key, *scores, GuidanceConfig.d4rl())
+    a = plain[..., S:]
+    expected = a + 0.5 * (jnp.clip(m_pi - a, -1, 1) - jnp.clip(0.5 * (m_beta - a), -1, 1))
+    np.testing.assert_allclose(guided[..., S:], expected, atol=2e-5)
+    np.testing.assert_allclose(guided[..., :S], plain[..., :S], atol=2e-5)
+
+
+def test_wrong_conditioning_size_is_a_value_error():
+    with pytest.raises(ValueError, match=r"cond_states must have shape \[n, 2\]"):
+        sample_chunk(make_diffusion(), jnp.zeros((4, 3)), jax.random.PRNGKey(0), None, None,
+                     GuidanceConfig.unguided())
+    with pytest.raises(ValueError, match="init_states"):
+        stitch(make_diffusion(), jnp.zeros((4,)), jax.random.PRNGKey(0), 5, None, None, GuidanceConfig.unguided())
+    with pytest.raises(ValueError, match="target_score"):
+        sample_chunk(make_diffusion(), jnp.zeros((4, 2)), jax.random.PRNGKey(0), None, None, GuidanceConfig.d4rl())
+
+
+THRESHOLD = 3.7  # raw state[0] ~ N(2, 1.33²): each row terminates with probability ≈ 0.1
+T_STITCH, T_GEN, N_STITCH = 4, 11, 256  # 4 chunks of 3 new rows, the last one partly used
+
+
+def terminate_high(obs):
+    return obs[..., 0] > THRESHOLD
+
+
+@pytest.fixture(scope="module")
+def stitched():
+    diff = make_diffusion(T=T_STITCH, D=8)
+    init = jnp.asarray(np.random.default_rng(2).normal(0, 1, (N_STITCH, S)), jnp.float32)
+    key = jax.random.PRNGKey(8)
+    run = jax.jit(stitch, static_argnums=(3, 4, 5, 7))
+    ro = run(diff, init, key, T_GEN, None, None, GuidanceConfig.unguided(), terminate_high)
+    return diff, init, key, ro
+
+
+def test_stitch_matches_chunk_by_chunk_sampling_and_shapes(stitched):
+    diff, init, key, ro = stitched
+    T = T_STITCH
+    assert isinstance(ro, Rollouts) and num_chunks(T_GEN, T) == 4 and num_chunks(12, T) == 4 and num_chunks(13, T) == 5
+    assert ro.states.shape == (N_STITCH, T_GEN, S) and ro.actions.shape == (N_STITCH, T_GEN, A)
+    assert ro.alive.shape == (N_STITCH, T_GEN) and ro.alive.dtype == jnp.bool_
+    cond, alive, rows = init, jnp.ones(N_STITCH, bool), []
+    for chunk_key in jax.random.split(key, 4):  # the documented loop, one chunk at a time
+        w = sample(diff, cond, chunk_key, None, None, GuidanceConfig.unguided())
+        rows.append(w[:, :T - 1])
+        alive = alive & ~terminate_high(w[:, :T - 1, :S]).any(axis=1)
+        cond = jnp.where(alive[:, None], w[:, T - 1, :S], init)  # next chunk starts at row T-1's state
+    rows = jnp.concatenate(rows, axis=1)[:, :T_GEN]
+    np.testing.assert_allclose(ro.states, rows[..., :S], atol=1e-5)
+    np.testing.assert_allclose(ro.actions, rows[..., S:], atol=1e-5)
+    np.testing.assert_array_equal(ro.states[:, 0], init)
+
+
+def test_alive_mask_semantics_with_a_synthetic_termination(stitched):
+    _, init, _, ro = stitched
+    T = T_STITCH
+    healthy = np.asarray(ro.states[..., 0] <= THRESHOLD)
+    np.testing.assert_array_equal(ro.alive, np.cumprod(healthy, axis=1).astype(bool))
+    alive = np.asarray(ro.alive)
+    assert alive[:, -1].any() and (~alive[:, -1]).any() and alive[:, 0].all()
+    # the first unhealthy row is stored: its state is above the threshold
+    first_dead = np.argmin(alive, axis=1)
+    died = ~alive[:, -1]
+    assert (np.asarray(ro.states)[died, first_dead[died], 0] > THRESHOLD).all()
+    # a rollout dead by the end of a chunk restarts the next chunk from its initial state
+    for k in range(1, num_chunks(T_GEN, T)):
+        dead_before = ~alive[:, k * (T - 1) - 1]
+        assert dead_before.any()
+        np.testing.assert_array_equal(np.asarray(ro.states)[dead_before, k * (T - 1)], np.asarray(init)[dead_before])
+
+
+def test_discounted_returns_counts_the_transition_into_termination():
+    gamma = 0.9
+    r = jnp.ones((3, 5))
+    alive = jnp.array([[1, 1, 1, 1, 1], [1, 1, 0, 0, 0], [0, 0, 0, 0, 0]], bool)
+    ours = discounted_returns(r, alive, gamma)
+    ref = discounted_returns(r, alive, gamma, reference=True)
+    np.testing.assert_allclose(ours, [sum(gamma**t for t in range(5)), 1 + gamma, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(ref, [sum(gamma**t for t in range(4)), 1.0, 0.0], rtol=1e-6)
+    nan_after_end = jnp.where(alive, r, jnp.nan)
+    np.testing.assert_allclose(discounted_returns(nan_after_end, alive, gamma), ours, rtol=1e-6)
+    with pytest.raises(ValueError, match="same shape"):
+        discounted_returns(r, alive[:, :4], gamma)
