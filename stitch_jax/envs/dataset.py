@@ -1,0 +1,79 @@
+"""Behavior datasets: many envs in parallel under a stochastic behavior policy, auto-reset, D4RL-style flags."""
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from stitch_jax.data.dataset import Transitions
+from stitch_jax.envs.registry import TaskSpec
+from stitch_jax.envs.rollout import check_policy, positive_int
+
+MAX_ENVS = 1024
+
+
+def default_n_envs(task: TaskSpec, n_transitions: int) -> int:
+    """Parallel streams used by default: one per `max_episode_steps` transitions, between 1 and MAX_ENVS."""
+    return int(min(MAX_ENVS, max(1, n_transitions // task.max_episode_steps)))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _collect(task, policy, n_envs, n_steps, params, key):
+    """Streams `[n_envs, n_steps, ...]`: obs, act, reward, next_obs, terminal, timeout (episode time limit)."""
+    k_reset, k_run = jax.random.split(key)
+    states = jax.vmap(task.reset)(jax.random.split(k_reset, n_envs))
+
+    def select(end, fresh, old):
+        return jax.tree_util.tree_map(
+            lambda f, o: jnp.where(end.reshape(end.shape + (1,) * (f.ndim - 1)), f, o), fresh, old)
+
+    def body(carry, step_key):
+        states, t = carry
+        k_act, k_reset = jax.random.split(step_key)
+        actions = policy.sample(params, states.obs, k_act)
+        nxt = jax.vmap(task.step)(states, actions)
+        terminal = jnp.asarray(nxt.done) > 0
+        t = t + 1
+        timeout = (t >= task.max_episode_steps) & ~terminal
+        end = terminal | timeout
+        fresh = jax.vmap(task.reset)(jax.random.split(k_reset, n_envs))
+        row = (states.obs, actions, nxt.reward, nxt.obs, terminal, timeout)
+        return (select(end, fresh, nxt), jnp.where(end, 0, t)), row
+
+    init = (states, jnp.zeros((n_envs,), jnp.int32))
+    _, rows = jax.lax.scan(body, init, jax.random.split(k_run, n_steps))
+    return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), rows)
+
+
+def make_dataset(task: TaskSpec, policy, behavior_params, n_transitions: int, key, *,
+                 n_envs: int | None = None) -> Transitions:
+    """Exactly `n_transitions` rows logged by `policy` (one policy's params) with stochastic actions.
+
+    `n_envs` streams (default `default_n_envs`) run `ceil(n_transitions / n_envs)` steps each, in one jitted
+    scan (vmapped envs). An episode ends at termination (`terminals`, the transition into the unhealthy state)
+    or after `task.max_episode_steps` steps (`timeouts`); the env then resets. Rows are ordered stream by
+    stream, so every episode is contiguous; the cut-off last episode of each stream (and of the final,
+    possibly shortened stream) is marked `timeouts=True` as a time truncation, so episodes never cross and
+    every row belongs to exactly one flagged episode. `next_observations` are the true next observations
+    (never the reset ones). Deterministic given `key` and `n_envs`.
+    """
+    check_policy(task, policy)
+    n_transitions = positive_int(n_transitions, "n_transitions")
+    n_envs = default_n_envs(task, n_transitions) if n_envs is None else positive_int(n_envs, "n_envs")
+    n_envs = min(n_envs, n_transitions)
+    if hasattr(policy, "validate_params"):
+        policy.validate_params(behavior_params, leading=())
+    n_steps = math.ceil(n_transitions / n_envs)
+    rows = _collect(task, policy, n_envs, n_steps, behavior_params, key)
+    obs, act, rew, next_obs, term, timeout = (np.asarray(x) for x in rows)
+    timeout = timeout.copy()
+    timeout[:, -1] |= ~term[:, -1]
+
+    def flat(x):
+        return x.reshape((n_envs * n_steps,) + x.shape[2:])[:n_transitions]
+
+    obs, act, rew, next_obs, term, timeout = map(flat, (obs, act, rew, next_obs, term, timeout))
+    timeout[-1] |= ~term[-1]
+    return Transitions(obs, act, rew, next_obs, term, timeout)

@@ -1,0 +1,78 @@
+"""Brax locomotion tasks on the MJX backend (hopper, walker2d, halfcheetah) as `TaskSpec`s.
+
+Observations (brax, `exclude_current_positions_from_observation=True`): `[q[1:], clip(qd, -10, 10)]` for
+halfcheetah, and for hopper / walker2d the same with `obs[0]` = torso height `x.pos[0, 2]` (brax writes it in
+place of the rootz joint value) and `obs[1]` = torso angle `q[2]`. Termination (`done`) in brax:
+
+- hopper: unhealthy unless `0.7 < z`, `|q[2]| < 0.2` and every entry of `(q[2:], qd)` lies in
+  `healthy_state_range`. Brax's default range (-100, 100) applies to the *unclipped* velocities, which the
+  observation does not contain, so we build hopper with `healthy_state_range=(-inf, inf)`: that bound becomes
+  "all finite" and the termination is computable from the observation. (Under the default, velocities above
+  100 never occur while the hopper is healthy; the D4RL reference's obs-based check is equally blind to them.)
+  The one case the observation cannot show is an infinite, non-NaN velocity, clipped to ±10 in the obs.
+- walker2d: unhealthy unless `0.8 < z < 2.0` and `-1 < q[2] < 1` (NaN compares false: unhealthy).
+- halfcheetah: never terminates.
+
+Actions in [-1, 1]^A are passed to brax unchanged (MJX clamps ctrl to the actuators' ctrlrange; the control
+cost uses the raw action). The reward depends on the x-displacement over the step, which the observation does
+not contain, so `true_reward` is None. Horizon 768, gamma 0.99, dataset episodes of at most 1000 steps.
+"""
+
+import jax
+import jax.numpy as jnp
+
+from stitch_jax.envs.registry import TaskSpec
+
+ENV_NAMES = {"hopper": "hopper", "walker2d": "walker2d", "halfcheetah": "halfcheetah"}
+ENV_KWARGS = {"hopper": {"healthy_state_range": (-float("inf"), float("inf"))}, "walker2d": {}, "halfcheetah": {}}
+
+
+def hopper_is_terminal(obs):
+    """`obs [..., 11]` -> bool `[...]`: NOT(all finite, height > 0.7, |angle| < 0.2)."""
+    healthy = jnp.all(jnp.isfinite(obs), axis=-1) & (obs[..., 0] > 0.7) & (obs[..., 1] > -0.2) & (obs[..., 1] < 0.2)
+    return ~healthy
+
+
+def walker2d_is_terminal(obs):
+    """`obs [..., 17]` -> bool `[...]`: NOT(0.8 < height < 2.0, -1 < angle < 1)."""
+    healthy = (obs[..., 0] > 0.8) & (obs[..., 0] < 2.0) & (obs[..., 1] > -1.0) & (obs[..., 1] < 1.0)
+    return ~healthy
+
+
+def halfcheetah_is_terminal(obs):
+    """Halfcheetah never terminates: False for every `obs [..., 17]`."""
+    return jnp.zeros(jnp.shape(obs)[:-1], bool)
+
+
+IS_TERMINAL = {"hopper": hopper_is_terminal, "walker2d": walker2d_is_terminal,
+               "halfcheetah": halfcheetah_is_terminal}
+
+
+def _strong(tree):
+    """Drop weak types so reset and step return identical pytree types (no retrace, clean scan carries)."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), tree)
+
+
+def brax_env(name: str):
+    """A fresh brax environment for task `name`, backend 'mjx', with the kwargs documented above."""
+    if name not in ENV_NAMES:
+        raise ValueError(f"unknown MJX task {name!r}; known: {', '.join(ENV_NAMES)}")
+    from brax import envs
+
+    return envs.get_environment(ENV_NAMES[name], backend="mjx", **ENV_KWARGS[name])
+
+
+def make_mjx_task(name: str) -> TaskSpec:
+    """TaskSpec for brax `name` (hopper 11/3, walker2d 17/6, halfcheetah 17/6) on backend 'mjx'."""
+    env = brax_env(name)
+
+    def reset(key):
+        return _strong(env.reset(key))
+
+    def step(state, action):
+        return _strong(env.step(state, action))
+
+    obs_dim = jax.eval_shape(reset, jax.random.PRNGKey(0)).obs.shape[-1]
+    return TaskSpec(name=name, obs_dim=int(obs_dim), act_dim=int(env.action_size), horizon=768,
+                    gamma=0.99, max_episode_steps=1000, reset=reset, step=step, is_terminal=IS_TERMINAL[name],
+                    true_reward=None)

@@ -1,0 +1,120 @@
+"""rollout_returns vs a step-by-step Python loop (pendulum; hopper with falls), real-physics termination agreement."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from stitch_jax.envs import make_task, rollout_returns
+from stitch_jax.envs import rollout
+from stitch_jax.policies import GaussianPolicy
+
+
+def cheap_compile(fn, *args):
+    """`jax.jit(fn)` compiled for `args` with XLA's cheap (unoptimised) backend: the reference loop's MJX
+    step then compiles in about half the time of an optimised build (same numbers up to float rounding)."""
+    options = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+    return jax.jit(fn).lower(*args).compile(compiler_options=options)
+
+
+def python_loop(task, policy, params, key, n_rollouts, horizon, gamma):
+    """Reference: the keys of `rollout_returns`, one single-env step per Python iteration.
+
+    Returns (returns [P, n], returns without stopping at termination [P, n], obs [P*n, H, S] after each step,
+    done [P*n, H], first terminal step [P*n] or -1).
+    """
+    n_policies = jax.tree_util.tree_leaves(params)[0].shape[0]
+    reset_keys, step_keys = rollout.rollout_keys(key, n_policies, n_rollouts, horizon)
+
+    def act_and_step(state, policy_params, step_key):
+        return task.step(state, policy.sample(policy_params, state.obs, step_key))
+
+    reset = cheap_compile(task.reset, reset_keys[0, 0])
+    first = jax.tree_util.tree_map(lambda x: x[0], params)
+    step = cheap_compile(act_and_step, reset(reset_keys[0, 0]), first, step_keys[0, 0, 0])
+    returns, unstopped = np.zeros((n_policies, n_rollouts)), np.zeros((n_policies, n_rollouts))
+    first_end, all_obs, all_done = [], [], []
+    for p in range(n_policies):
+        policy_params = jax.tree_util.tree_map(lambda x: x[p], params)
+        for i in range(n_rollouts):
+            state, alive, end = reset(reset_keys[p, i]), True, -1
+            for t in range(horizon):
+                state = step(state, policy_params, step_keys[p, i, t])
+                reward = gamma**t * float(state.reward)
+                returns[p, i] += reward if alive else 0.0
+                unstopped[p, i] += reward
+                done = float(state.done) > 0
+                end = t if alive and done else end
+                alive = alive and not done
+                all_obs.append(np.asarray(state.obs))
+                all_done.append(done)
+            first_end.append(end)
+    n = n_policies * n_rollouts
+    return (returns, unstopped, np.reshape(all_obs, (n, horizon, -1)), np.reshape(all_done, (n, horizon)),
+            np.array(first_end))
+
+
+def test_pendulum_matches_python_loop():
+    task = make_task("pendulum")
+    policy = GaussianPolicy(3, 1, hidden=(8,))
+    params = policy.init_stack(jax.random.PRNGKey(0), 2)
+    key = jax.random.PRNGKey(1)
+    got = rollout_returns(task, policy, params, key, 3, horizon=7, gamma=0.9)
+    want, _, _, _, _ = python_loop(task, policy, params, key, 3, 7, 0.9)
+    assert got.shape == (2, 3) and got.dtype == jnp.float32
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    assert np.std(want) > 0.1  # policies x rollouts really differ
+    cache = rollout._returns._cache_size()
+    again = rollout_returns(task, policy, params, jax.random.PRNGKey(2), 3, horizon=7, gamma=0.5)
+    assert rollout._returns._cache_size() == cache  # new key and gamma reuse the compiled program
+    assert not np.allclose(again, got)
+    np.testing.assert_array_equal(rollout_returns(task, policy, params, key, 3, horizon=7, gamma=0.9), got)
+
+
+def test_bad_inputs():
+    task = make_task("pendulum")
+    policy = GaussianPolicy(3, 1, hidden=(8,))
+    params = policy.init_stack(jax.random.PRNGKey(0), 2)
+    key = jax.random.PRNGKey(0)
+    with pytest.raises(ValueError, match="n_rollouts"):
+        rollout_returns(task, policy, params, key, 0)
+    with pytest.raises(ValueError, match="gamma"):
+        rollout_returns(task, policy, params, key, 2, gamma=1.5)
+    with pytest.raises(TypeError, match="horizon"):
+        rollout_returns(task, policy, params, key, 2, horizon=2.5)
+    with pytest.raises(ValueError, match="leading"):
+        rollout_returns(task, policy, policy.init(key), key, 2)
+    with pytest.raises(ValueError, match="obs_dim"):
+        rollout_returns(task, GaussianPolicy(4, 1, hidden=(8,)), params, key, 2)
+    with pytest.raises(TypeError, match="TaskSpec"):
+        rollout_returns("pendulum", policy, params, key, 2)
+
+
+HOPPER_H = 25
+
+
+@pytest.fixture(scope="module")
+def hopper_case():
+    """Two random unsquashed policies with large actions (std e) on hopper: they fall within a few steps."""
+    task = make_task("hopper")
+    policy = GaussianPolicy(11, 3, hidden=(16,), squash=None)
+    params = policy.init_stack(jax.random.PRNGKey(4), 2)
+    params["log_std"]["bias"] = params["log_std"]["bias"] + 1.0
+    key = jax.random.PRNGKey(5)
+    return task, policy, params, key, python_loop(task, policy, params, key, 2, HOPPER_H, 0.99)
+
+
+def test_hopper_termination_agrees_with_done_along_real_rollouts(hopper_case):
+    task, _, _, _, (_, _, obs, done, first_end) = hopper_case
+    np.testing.assert_array_equal(np.asarray(task.is_terminal(obs)), done)
+    assert (first_end >= 0).any() and done.any() and not done[:, 0].all()
+
+
+def test_hopper_matches_python_loop(hopper_case):
+    task, policy, params, key, (want, unstopped, _, _, first_end) = hopper_case
+    got = rollout_returns(task, policy, params, key, 2, horizon=HOPPER_H, gamma=0.99)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+    ended = first_end.reshape(2, 2) >= 0
+    assert ended.any()
+    # the rewards after a fall (healthy bonus included) are really excluded
+    assert np.all(np.abs(np.asarray(got)[ended] - unstopped[ended]) > 0.5)
