@@ -8,7 +8,7 @@ TRUE = np.array([0.0, 10.0, 20.0, 30.0, 40.0])
 
 
 def test_perfect_estimates():
-    s = metrics.summarize(TRUE, np.stack([TRUE, TRUE + 1e-9]))
+    s = metrics.summarize(TRUE, np.stack([TRUE + 1e-9, TRUE - 1e-9]))
     assert s["spearman"]["mean"] == pytest.approx(1.0)
     assert s["regret_at_1"]["mean"] == 0.0 and s["regret_at_2"]["mean"] == 0.0
     assert s["log_rmse_pooled"] < -15
