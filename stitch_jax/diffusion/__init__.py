@@ -11,5 +11,8 @@ __getattr__, __dir__ = lazy_namespace(__name__, {
     "load_trained_diffusion": "train",
     "GuidanceConfig": "guidance",
     "sample_chunk": "sampler",
-    "stitch": "stitch", "Rollouts": "stitch",
+    "Rollouts": "stitch",
 })
+
+# The submodule `stitch` shares the function's name: import it eagerly so the package attribute is the function.
+from stitch_jax.diffusion.stitch import stitch  # noqa: E402
