@@ -25,7 +25,7 @@ def add_demo_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--transitions", type=int, help="behavior dataset size (default: the suite's recipe)")
     parser.add_argument("--samples", type=int, default=32, help="synthetic rollouts per policy and trial")
     parser.add_argument("--trials", type=int, default=3)
-    parser.add_argument("--action-scale", type=float, default=0.5)
+    parser.add_argument("--action-scale", type=float, default=0.3)
     parser.add_argument("--ratio", type=float, default=0.5)
     parser.add_argument("--no-neg-grad", action="store_true", help="target guidance only")
     parser.add_argument("--reward", choices=("true", "learned"), default="true",
