@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: install  ## run the CPU test suite
-	JAX_PLATFORMS=cpu $(PY) -m pytest -q
+	JAX_PLATFORMS=cpu $(PY) -m pytest -q -n 2
 
 demo: install  ## end-to-end STITCH-OPE on the CPU demo task (pendulum suite), prints estimates vs oracle
 	JAX_PLATFORMS=cpu $(PY) -m stitch_jax demo
