@@ -32,6 +32,7 @@ from stitch_jax.diffusion.config import EXECUTION_FIELDS, DiffusionConfig
 from stitch_jax.diffusion.losses import loss
 from stitch_jax.diffusion.schedule import Schedule, cosine_schedule
 from stitch_jax.diffusion.unet import TemporalUNet, init_params
+from stitch_jax.keys import as_prng_key
 
 CHECKPOINT_DIR = "checkpoints"
 LOG_FILE = "train_log.jsonl"
@@ -97,18 +98,9 @@ def make_optimizer(config: DiffusionConfig) -> optax.GradientTransformation:
     return optax.adam(learning_rate_fn(config))
 
 
-def _as_key(key) -> jax.Array:
-    key = jnp.asarray(key)
-    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
-        key = jax.random.key_data(key)
-    if key.shape != (2,) or key.dtype != jnp.uint32:
-        raise ValueError(f"expected a jax.random.PRNGKey (uint32 [2]), got dtype {key.dtype} shape {key.shape}")
-    return key
-
-
 def init_train_state(config: DiffusionConfig, obs_dim: int, act_dim: int, key) -> DiffusionTrainState:
     """Fresh state: params from split(key)[0], base training key split(key)[1], EMA = params, step 0."""
-    return _init_train_state(_as_key(key), config=config, obs_dim=obs_dim, act_dim=act_dim)
+    return _init_train_state(as_prng_key(key), config=config, obs_dim=obs_dim, act_dim=act_dim)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "obs_dim", "act_dim"))

@@ -28,6 +28,7 @@ import numpy as np
 from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.stitch import Rollouts, discounted_returns, stitch
 from stitch_jax.estimators.base import check_trials, num_policies
+from stitch_jax.keys import as_prng_key
 from stitch_jax.policies.scores import MODES, score
 
 RETURNS = ("full", "reference")
@@ -45,15 +46,6 @@ def _partition(tree):
         return jax.tree_util.tree_unflatten(treedef, [next(it) if a else s for a, s in zip(is_array, static)])
 
     return arrays, rebuild
-
-
-def _as_key(key):
-    key = jnp.asarray(key)
-    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
-        key = jax.random.key_data(key)
-    if key.shape != (2,) or key.dtype != jnp.uint32:
-        raise TypeError(f"key must be a jax.random.PRNGKey (uint32 [2]), got dtype {key.dtype} shape {key.shape}")
-    return key
 
 
 def _as_reward(reward):
@@ -179,7 +171,7 @@ class StitchOPE:
         from stitch_jax.diffusion.config import DiffusionConfig
         from stitch_jax.diffusion.train import load_trained_diffusion, train_diffusion
 
-        k_diff, k_reward, k_bc = jax.random.split(_as_key(key), 3)
+        k_diff, k_reward, k_bc = jax.random.split(as_prng_key(key), 3)
         if isinstance(diffusion, (str, os.PathLike)):
             diffusion = load_trained_diffusion(diffusion)
         elif isinstance(diffusion, DiffusionConfig):
@@ -259,7 +251,7 @@ class StitchOPE:
         trials = check_trials(trials)
         num_policies(self.target_policy, target_params)
         target_params = jax.tree_util.tree_map(jnp.asarray, target_params)
-        trial_keys = jax.vmap(jax.random.fold_in, (None, 0))(_as_key(key), jnp.arange(trials))
+        trial_keys = jax.vmap(jax.random.fold_in, (None, 0))(as_prng_key(key), jnp.arange(trials))
         return (self._model_arrays, self._guidance_arg(), jnp.float32(self.gamma), target_params, trial_keys)
 
     def _guidance_arg(self):
@@ -306,6 +298,6 @@ class StitchOPE:
     def rollouts(self, target_params, key) -> Rollouts:
         """The rollouts of one trial (trial index 0 of `estimate` with the same key): arrays `[P, N, T_gen, ...]`."""
         num_policies(self.target_policy, target_params)
-        trial_key = jax.random.fold_in(_as_key(key), 0)
+        trial_key = jax.random.fold_in(as_prng_key(key), 0)
         return self._rollouts(self._model_arrays, self._guidance_arg(), jnp.float32(self.gamma),
                               jax.tree_util.tree_map(jnp.asarray, target_params), trial_key)

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from stitch_jax.policies.bc import fit_minibatch, fold_input_normalization, obs_actions
-from stitch_jax.policies.gaussian import check_param_shapes
+from stitch_jax.policies.gaussian import check_last_dim, check_param_shapes
 
 
 class NoDensityError(NotImplementedError, ValueError):
@@ -119,16 +119,10 @@ class DiffusionPolicy:
         return check_param_shapes(params, expected, leading, repr(self))
 
     # ------------------------------------------------------------------ denoiser and its uses
-    def _check(self, x, dim: int, what: str) -> jax.Array:
-        x = jnp.asarray(x, jnp.float32)
-        if x.ndim < 1 or x.shape[-1] != dim:
-            raise ValueError(f"{what} must have shape [..., {dim}], got {x.shape}")
-        return x
-
     def epsilon(self, params: dict, act_k, k, obs) -> jax.Array:
         """Predicted noise ε_φ(a_k `[..., A]`, k int `[...]`, s `[..., S]`) -> `[..., A]`."""
-        act_k = self._check(act_k, self.act_dim, "act")
-        obs = self._check(obs, self.obs_dim, "obs")
+        act_k = check_last_dim(act_k, self.act_dim, "act")
+        obs = check_last_dim(obs, self.obs_dim, "obs")
         return self.model.apply({"params": params["params"]}, act_k, jnp.asarray(k, jnp.int32), obs)
 
     def score(self, params: dict, obs, act) -> jax.Array:
@@ -152,8 +146,8 @@ class DiffusionPolicy:
         action variance bounds the mean conditional variance); the expectation runs over the rows and one fresh
         noise draw per row and step.
         """
-        obs = self._check(obs, self.obs_dim, "obs")
-        act = self._check(act, self.act_dim, "act")
+        obs = check_last_dim(obs, self.obs_dim, "obs")
+        act = check_last_dim(act, self.act_dim, "act")
         abar = self.alphas_cumprod
 
         def mean_eps_sq(inputs):
@@ -189,7 +183,7 @@ class DiffusionPolicy:
 
     def sample(self, params: dict, obs, key: jax.Array) -> jax.Array:
         """One action per row of obs `[..., S]` -> `[..., A]` in [-1, 1] (ancestral sampling, a `lax.scan`)."""
-        obs = self._check(obs, self.obs_dim, "obs")
+        obs = check_last_dim(obs, self.obs_dim, "obs")
         k_init, k_steps = jax.random.split(key)
         act_init = jax.random.normal(k_init, obs.shape[:-1] + (self.act_dim,), jnp.float32)
         return self._reverse(params, obs, act_init, k_steps, 1.0)
@@ -201,7 +195,7 @@ class DiffusionPolicy:
         i.e. the conditional mean up to the O(sqrt(ᾱ_{D-1})) leftover signal; in general a deterministic,
         mode-seeking summary of π(·|s).
         """
-        obs = self._check(obs, self.obs_dim, "obs")
+        obs = check_last_dim(obs, self.obs_dim, "obs")
         act_init = jnp.zeros(obs.shape[:-1] + (self.act_dim,), jnp.float32)
         return self._reverse(params, obs, act_init, jax.random.PRNGKey(0), 0.0)
 

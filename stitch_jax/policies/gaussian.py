@@ -39,6 +39,14 @@ def format_shape(shape: tuple) -> str:
     return "(" + ", ".join(str(d) for d in shape) + ("," if len(shape) == 1 else "") + ")"
 
 
+def check_last_dim(x, dim: int, what: str) -> jax.Array:
+    """`x` as float32 `[..., dim]`; ValueError naming `what` otherwise."""
+    x = jnp.asarray(x, jnp.float32)
+    if x.ndim < 1 or x.shape[-1] != dim:
+        raise ValueError(f"{what} must have shape [..., {dim}], got {x.shape}")
+    return x
+
+
 def check_param_shapes(params, expected, leading: tuple, owner: str) -> tuple[int, ...]:
     """Check every leaf of `params` has shape `leading + expected_leaf.shape` (same tree as `expected`).
 
@@ -136,15 +144,9 @@ class GaussianPolicy:
         return check_param_shapes(params, expected, leading, repr(self))
 
     # ------------------------------------------------------------------ forward pass
-    def _check_last(self, x, dim: int, what: str) -> jax.Array:
-        x = jnp.asarray(x, jnp.float32)
-        if x.ndim < 1 or x.shape[-1] != dim:
-            raise ValueError(f"{what} must have shape [..., {dim}], got {x.shape}")
-        return x
-
     def apply(self, params: dict, obs) -> tuple[jax.Array, jax.Array]:
         """obs `[..., S]` -> (mean `[..., A]`, log_std `[..., A]`), both pre-squash; log_std clipped."""
-        h = self._check_last(obs, self.obs_dim, "obs")
+        h = check_last_dim(obs, self.obs_dim, "obs")
         act_fn = _ACTIVATIONS[self.activation]
         for i in range(len(self.hidden)):
             layer = params[f"hidden_{i}"]
@@ -162,7 +164,7 @@ class GaussianPolicy:
         atanh(a) = ½(log1p(a) − log1p(−a)). With the clip the log-density stays finite at a = ±1 (and its
         gradient w.r.t. a is zero outside the clip range).
         """
-        act = self._check_last(act, self.act_dim, "act")
+        act = check_last_dim(act, self.act_dim, "act")
         mean, log_std = self.apply(params, obs)
         if self.squash == "tanh":
             a = jnp.clip(act, -ACTION_CLIP, ACTION_CLIP)
