@@ -23,7 +23,9 @@ import jax
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 from stitch_jax.envs.registry import MJX_TASKS  # noqa: E402
-from stitch_jax.envs.suite import build_suite, default_recipe, load_suite, stream_key  # noqa: E402
+from stitch_jax.suites.build import BuildInterrupted, build_suite  # noqa: E402
+from stitch_jax.suites.load import load_suite  # noqa: E402
+from stitch_jax.suites.recipe import default_recipe, stream_key  # noqa: E402
 
 
 def tiny_recipe(task: str):
@@ -52,12 +54,14 @@ def bench_oracle(suite, n_rollouts: int, horizon: int) -> dict:
     return out
 
 
-def run_task(task: str, out_root: pathlib.Path, tiny: bool, bench: bool, ppo_seconds: float | None) -> dict:
+def run_task(task: str, out_root: pathlib.Path, tiny: bool, bench: bool, ppo_seconds: float | None,
+             deadline: float | None = None) -> dict:
     recipe = tiny_recipe(task) if tiny else default_recipe(task)
     if ppo_seconds is not None:
         recipe = dataclasses.replace(recipe, max_ppo_seconds=ppo_seconds if ppo_seconds > 0 else None)
     t0 = time.perf_counter()
-    suite = build_suite(recipe, out_root, progress=True)
+    suite = build_suite(recipe, out_root, progress=True, resume=True, deadline=deadline,
+                        work_dir=out_root / ".build" / task)
     total = time.perf_counter() - t0
     rec = suite.recipe
     t = rec["timings_s"]
@@ -103,7 +107,9 @@ def main(argv=None):
     parser.add_argument("--bench-only", action="store_true",
                         help="only the oracle benchmark, on the suite already in OUT/<task>/ (JSON to stdout)")
     parser.add_argument("--ppo-seconds", type=float,
-                        help="override the recipe's PPO wall-time cap (default 270 s; <= 0: no cap)")
+                        help="override the recipe's PPO wall-time cap (default none; <= 0: no cap)")
+    parser.add_argument("--stop-after", type=float,
+                        help="save and exit 75 after this many seconds; the next run resumes (OUT/.build/<task>)")
     args = parser.parse_args(argv)
     out_root = pathlib.Path(args.out)
     if args.bench_only:
@@ -115,8 +121,13 @@ def main(argv=None):
         return []
     out_root.mkdir(parents=True, exist_ok=True)
     rows = []
+    deadline = None if args.stop_after is None else time.perf_counter() + args.stop_after
     for task in args.task or MJX_TASKS:
-        rows.append(run_task(task, out_root, args.tiny, not args.no_bench, args.ppo_seconds))
+        try:
+            rows.append(run_task(task, out_root, args.tiny, not args.no_bench, args.ppo_seconds, deadline))
+        except BuildInterrupted as err:
+            print(err, flush=True)
+            raise SystemExit(75) from None
         print(table(rows[-1:]), flush=True)
     print(table(rows))
     (out_root / "timings.md").write_text(table(rows) + "\n")

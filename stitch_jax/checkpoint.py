@@ -2,7 +2,8 @@
 
 Layout of a checkpoint directory `path/`:
   arrays/        orbax PyTree checkpoint of the leaves, keyed `leaf_00000`, ...
-  manifest.json  the key path, shape and dtype of every leaf (to rebuild or check the tree)
+  manifest.json  the key path, shape and dtype of every leaf (to rebuild or check the tree; zero-size leaves,
+                 which orbax cannot store, are rebuilt from it alone)
   config.json    the user's config dict
 The directory is assembled under a temporary name beside `path` and renamed into place only when complete, so an
 interrupted save never leaves a half-written checkpoint under the final name.
@@ -55,7 +56,8 @@ def save(path, tree, config: dict) -> None:
     for i, (key_path, leaf) in enumerate(leaves_with_paths):
         where = jax.tree_util.keystr(key_path)
         array = _as_array(leaf, where)
-        arrays[_leaf_name(i)] = array
+        if array.size:  # orbax refuses zero-size arrays: those live in the manifest alone
+            arrays[_leaf_name(i)] = array
         manifest.append({"path": [_path_entry(k) for k in key_path], "keystr": where,
                          "shape": list(array.shape), "dtype": str(array.dtype)})
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -112,7 +114,8 @@ def restore(path, like=None):
     manifest = json.loads((path / "manifest.json").read_text())["leaves"]
     config = json.loads((path / "config.json").read_text())
     stored = ocp.PyTreeCheckpointer().restore(path / "arrays")
-    leaves = [np.asarray(stored[_leaf_name(i)]) for i in range(len(manifest))]
+    leaves = [np.asarray(stored[_leaf_name(i)]) if _leaf_name(i) in stored
+              else np.zeros(entry["shape"], np.dtype(entry["dtype"])) for i, entry in enumerate(manifest)]
     if like is None:
         return _nest(manifest, leaves), config
     like_with_paths, treedef = jax.tree_util.tree_flatten_with_path(like)

@@ -4,21 +4,83 @@ This is the only module that reads files named on a command line; each subcomman
 """
 
 import argparse
+import dataclasses
 import pathlib
 import runpy
 import sys
+import time
+
+EXIT_RESUMABLE = 75
+"""Exit status of `suite` when it stopped at `--stop-after` with its state saved (EX_TEMPFAIL: run again)."""
 
 
 def _train(args) -> None:
     from stitch_jax.diffusion.train import train_from_config_file
+    from stitch_jax.suites.load import load_suite
 
-    train_from_config_file(args.config, args.run_dir)
+    train_from_config_file(args.config, args.run_dir, task_data=lambda task: load_suite(task).dataset())
+
+
+def add_suite_arguments(parser: argparse.ArgumentParser) -> None:
+    """`--task` (required), `--out`, `--seed`, resume controls and size overrides of the default recipe."""
+    from stitch_jax.envs.registry import TASKS
+    from stitch_jax.suites.build import DEFAULT_WORK_ROOT
+    from stitch_jax.suites.recipe import DEFAULT_ROOT
+
+    parser.add_argument("--task", required=True, choices=TASKS)
+    parser.add_argument("--out", default=DEFAULT_ROOT, help=f"suite root; writes OUT/<task>/ (default {DEFAULT_ROOT})")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the build whose state is in the work directory (same recipe)")
+    parser.add_argument("--work-dir", help=f"build state directory (default {DEFAULT_WORK_ROOT}/<task>)")
+    parser.add_argument("--stop-after", type=float,
+                        help=f"save and exit with status {EXIT_RESUMABLE} once this many seconds have passed "
+                             "(at the next PPO chunk or stage boundary); continue with --resume")
+    parser.add_argument("--total-steps", type=int, help="PPO env steps (default: the task's recipe)")
+    parser.add_argument("--num-envs", type=int, help="PPO parallel envs")
+    parser.add_argument("--snapshot-every", type=int, help="PPO updates between snapshots")
+    parser.add_argument("--screen-rollouts", type=int)
+    parser.add_argument("--candidates-per-target", type=int)
+    parser.add_argument("--behavior-candidates", type=int)
+    parser.add_argument("--oracle-rollouts", type=int)
+    parser.add_argument("--dataset-transitions", type=int)
+    parser.add_argument("--eval-horizon", type=int, help="oracle horizon (default: the task's)")
+    parser.add_argument("--max-ppo-seconds", type=float, help="cap on PPO wall time (<= 0: no cap)")
+    parser.add_argument("--max-ppo-updates", type=int, help="stop PPO after this many updates")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def recipe_from_args(args):
+    """The default recipe of `args.task` with the command line's overrides applied."""
+    from stitch_jax.suites.recipe import default_recipe
+
+    recipe = default_recipe(args.task, args.seed)
+    ppo = {k: v for k, v in (("total_steps", getattr(args, "total_steps", None)),
+                             ("num_envs", getattr(args, "num_envs", None))) if v is not None}
+    over = {k: getattr(args, k, None) for k in ("snapshot_every", "screen_rollouts", "candidates_per_target",
+                                                "behavior_candidates", "oracle_rollouts", "dataset_transitions",
+                                                "eval_horizon", "max_ppo_seconds", "max_ppo_updates")}
+    over = {k: v for k, v in over.items() if v is not None}
+    if over.get("max_ppo_seconds", 1.0) <= 0:
+        over["max_ppo_seconds"] = None
+    if ppo:
+        over["ppo"] = dataclasses.replace(recipe.ppo, **ppo)
+    return dataclasses.replace(recipe, **over)
 
 
 def _suite(args) -> None:
-    from stitch_jax.envs.suite import build_suite_cli
+    from stitch_jax.suites.build import BuildInterrupted, build_suite
 
-    build_suite_cli(args)
+    t0 = time.perf_counter()
+    deadline = None if args.stop_after is None else t0 + args.stop_after
+    try:
+        suite = build_suite(recipe_from_args(args), args.out, progress=not args.no_progress, work_dir=args.work_dir,
+                            resume=args.resume, deadline=deadline)
+    except BuildInterrupted as err:
+        print(f"{err} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+        raise SystemExit(EXIT_RESUMABLE) from None
+    print((suite.path / "README.md").read_text())
+    print(f"suite written to {suite.path} in {time.perf_counter() - t0:.1f} s")
 
 
 def _demo(args) -> None:
@@ -45,8 +107,6 @@ def build_parser() -> argparse.ArgumentParser:
     train.set_defaults(func=_train)
 
     suite = sub.add_parser("suite", help="build a benchmark suite (policy ladder, behavior policy, oracle)")
-    from stitch_jax.envs.suite import add_suite_arguments
-
     add_suite_arguments(suite)
     suite.set_defaults(func=_suite)
 

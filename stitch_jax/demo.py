@@ -44,7 +44,7 @@ def main(args) -> dict:
     from stitch_jax.diffusion.config import DiffusionConfig
     from stitch_jax.diffusion.guidance import GuidanceConfig
     from stitch_jax.diffusion.train import train_diffusion
-    from stitch_jax.envs.suite import load_suite
+    from stitch_jax.suites.load import load_suite
     from stitch_jax.estimators.stitch import StitchOPE
 
     t_start = time.perf_counter()

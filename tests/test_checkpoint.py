@@ -71,3 +71,14 @@ def test_missing_checkpoint_and_bad_config(tmp_path):
         checkpoint.restore(tmp_path / "nope")
     with pytest.raises(TypeError, match="JSON-serialisable"):
         checkpoint.save(tmp_path / "ck", {"x": np.ones(1)}, {"f": object()})
+
+
+def test_zero_size_leaves_round_trip(tmp_path):
+    """MJX env states hold zero-size arrays (no contacts), which orbax alone refuses to save."""
+    tree = {"contact": np.zeros((4, 0, 3), np.float32), "x": np.arange(3.0, dtype=np.float32),
+            "empty_int": np.zeros((0,), np.int32)}
+    checkpoint.save(tmp_path / "c", tree, {})
+    got, _ = checkpoint.restore(tmp_path / "c", like=tree)
+    for k in tree:
+        assert got[k].shape == tree[k].shape and got[k].dtype == tree[k].dtype
+    np.testing.assert_array_equal(got["x"], tree["x"])

@@ -9,7 +9,8 @@ PUBLIC = {
     "stitch_jax.diffusion": ["TemporalUNet", "cosine_schedule", "DiffusionConfig", "q_sample", "loss",
                              "denoise_mean", "train_diffusion", "GuidanceConfig", "sample_chunk", "stitch"],
     "stitch_jax.policies": ["GaussianPolicy", "score", "DiffusionPolicy", "fit_behavior_cloning"],
-    "stitch_jax.envs": ["make_task", "TaskSpec", "rollout_returns", "make_dataset", "load_suite"],
+    "stitch_jax.envs": ["make_task", "TaskSpec", "rollout_returns", "make_dataset"],
+    "stitch_jax.suites": ["load_suite", "build_suite", "default_recipe", "select_ladder"],
     "stitch_jax.estimators": ["StitchOPE"],
 }
 

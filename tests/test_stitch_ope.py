@@ -101,7 +101,7 @@ def test_unet_estimate_shapes_determinism_and_keys(unet_estimator):
     finally:
         est.guidance = guidance
     assert not np.allclose(weaker, values)
-    assert len(est._compiled) == 1  # every call above reused the one compiled program
+    assert est.n_compiled == 1  # every call above reused the one compiled program
 
 
 def test_bad_target_params_and_nan_rollouts_raise(unet_estimator):

@@ -1,19 +1,26 @@
-"""Suite: ladder / behavior selection, recipe checks, loading errors, and the committed pendulum suite."""
+"""Suite: ladder / behavior selection, recipe checks, loading errors, the committed suites, resumable builds."""
 
+import dataclasses
 import itertools
 import json
 import pathlib
 import shutil
+import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stitch_jax.envs import load_suite, rollout_returns, select_ladder
-from stitch_jax.envs.suite import RECIPE_VERSION, SuiteRecipe, default_recipe, screen_candidates, select_behavior
+from stitch_jax import checkpoint
+from stitch_jax.envs import rollout_returns
+from stitch_jax.suites import load_suite, select_ladder
+from stitch_jax.suites.build import BuildInterrupted, behavior_offset, build_suite
+from stitch_jax.suites.recipe import RECIPE_VERSION, SuiteRecipe, default_recipe
+from stitch_jax.suites.selection import gap_ratio, screen_candidates, select_behavior
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent / "experiments" / "suite"
+COMMITTED = sorted(p.name for p in ROOT.iterdir() if (p / "recipe.json").exists())
 
 
 def _objective(values, idx, n):
@@ -144,3 +151,88 @@ def test_suite_dataset_is_deterministic(suite):
     np.testing.assert_array_equal(a.observations, b.observations)
     np.testing.assert_array_equal(a.actions, b.actions)
     assert np.asarray(a.timeouts).sum() == 2  # episodes of 200 steps
+
+
+def test_screen_candidates_include_those_nearest_the_behavior_level():
+    values = np.linspace(0.0, 90.0, 91)
+    cands = screen_candidates(values, n=10, per_target=1, behavior_fraction=1 / 3, per_behavior=4)
+    assert {29, 30, 31} <= set(cands.tolist())  # level 30: 30 is a ladder level too, 29 and 31 its neighbours
+    with pytest.raises(ValueError, match="per_behavior"):
+        screen_candidates(values, n=10, per_behavior=2)
+
+
+def test_gap_ratio():
+    assert gap_ratio([0.0, 1.0, 2.0, 3.0]) == pytest.approx(1.0)
+    assert gap_ratio([3.0, 0.0, 1.0, 2.0, 10.0]) == pytest.approx(7.0)
+    with pytest.raises(ValueError, match="distinct"):
+        gap_ratio([1.0, 1.0, 1.0])
+
+
+@pytest.mark.parametrize("task", COMMITTED)
+def test_committed_suite_meets_the_ladder_rules(task):
+    """Every committed suite loads; its ladder spreads (largest gap <= 2.5 x median gap) and its behavior's value
+    lies within 10 % of the range from the one-third level, as issue 8 asks."""
+    suite = load_suite(task, ROOT)
+    assert suite.n_targets == 10 and np.all(np.diff(suite.oracle_values) > 0)
+    assert gap_ratio(suite.oracle_values) <= 2.5, suite.oracle_values
+    assert behavior_offset(suite.oracle, 1 / 3) <= 0.10, (suite.behavior_value, suite.oracle_values)
+    assert suite.behavior_value not in set(suite.oracle_values.tolist())
+
+
+def _tiny_recipe():
+    recipe = default_recipe("pendulum")
+    ppo = dataclasses.replace(recipe.ppo, total_steps=8 * 16 * 6, num_envs=8, unroll_length=16, num_epochs=2,
+                              num_minibatches=2, hidden=(8, 8), value_hidden=(8, 8))
+    return dataclasses.replace(recipe, ppo=ppo, snapshot_every=1, n_targets=3, screen_rollouts=4, oracle_rollouts=6,
+                               candidates_per_target=1, behavior_candidates=2, dataset_transitions=300,
+                               eval_horizon=12)
+
+
+def _artifacts(path):
+    params, _ = checkpoint.restore(path / "policies")
+    behavior, _ = checkpoint.restore(path / "behavior")
+    record = json.loads((path / "recipe.json").read_text())
+    ladder = {k: v for k, v in record["ladder"].items() if k != "train_wall_s"}
+    return params, behavior, json.loads((path / "oracle.json").read_text()), \
+        json.loads((path / "normalizer.json").read_text()), ladder
+
+
+def test_resumed_build_equals_uninterrupted(tmp_path, monkeypatch):
+    """Stopped once inside PPO (deadline) and once by a crash in the oracle stage, then resumed: the same suite."""
+    from stitch_jax.envs import rollout
+
+    recipe = _tiny_recipe()
+    build_suite(recipe, tmp_path / "a", progress=False, work_dir=tmp_path / "wa")
+    with pytest.raises(BuildInterrupted, match="--resume"):
+        build_suite(recipe, tmp_path / "b", progress=False, work_dir=tmp_path / "wb", deadline=time.perf_counter())
+    state = json.loads((tmp_path / "wb" / "ppo" / "config.json").read_text())
+    assert 0 < state["updates_done"] < recipe.ppo.num_updates
+
+    real, calls = rollout.rollout_returns, []
+
+    def crash_on_oracle(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("machine taken back")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(rollout, "rollout_returns", crash_on_oracle)
+    with pytest.raises(RuntimeError, match="taken back"):
+        build_suite(recipe, tmp_path / "b", progress=False, work_dir=tmp_path / "wb", resume=True)
+    monkeypatch.setattr(rollout, "rollout_returns", real)
+    assert (tmp_path / "wb" / "screen.json").exists() and not (tmp_path / "wb" / "oracle.json").exists()
+    build_suite(recipe, tmp_path / "b", progress=False, work_dir=tmp_path / "wb", resume=True)
+
+    a, b = _artifacts(tmp_path / "a" / "pendulum"), _artifacts(tmp_path / "b" / "pendulum")
+    jax.tree.map(np.testing.assert_array_equal, a[:2], b[:2])
+    assert a[2:] == b[2:]
+    assert (tmp_path / "b" / "pendulum" / "ladder.png").stat().st_size > 10_000
+
+
+def test_resume_refuses_another_recipe(tmp_path):
+    recipe = _tiny_recipe()
+    with pytest.raises(BuildInterrupted):
+        build_suite(recipe, tmp_path, progress=False, work_dir=tmp_path / "w", deadline=time.perf_counter())
+    other = dataclasses.replace(recipe, oracle_rollouts=7)
+    with pytest.raises(ValueError, match="another recipe.*oracle_rollouts"):
+        build_suite(other, tmp_path, progress=False, work_dir=tmp_path / "w", resume=True)

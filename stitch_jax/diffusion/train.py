@@ -279,13 +279,14 @@ def load_trained_diffusion(run_dir) -> TrainedDiffusion:
                             normalizer=jax.tree.map(jnp.asarray, tree["normalizer"]))
 
 
-def train_from_config_file(path, run_dir, data=None, *, resume=True, progress=True) -> TrainedDiffusion:
+def train_from_config_file(path, run_dir, data=None, *, task_data=None, resume=True,
+                           progress=True) -> TrainedDiffusion:
     """Train from a JSON config into `run_dir`, resuming from its latest checkpoint by default.
 
     The JSON object holds DiffusionConfig fields plus the training data: "data" (an npz path written by
-    `stitch_jax.data.save_npz`) or "task" (the behavior dataset of the committed suite,
-    `stitch_jax.envs.suite.load_suite(task).dataset()`). A `data` argument (Transitions or npz path) overrides
-    both. The key is PRNGKey(config.seed).
+    `stitch_jax.data.save_npz`) or "task", resolved by `task_data(task) -> Transitions` (the CLI passes the
+    committed suite's behavior dataset, `stitch_jax.suites.load_suite(task).dataset()`). A `data` argument
+    (Transitions or npz path) overrides both. The key is PRNGKey(config.seed).
     """
     from stitch_jax.data.io import load_npz  # h5py behind it: only needed here
 
@@ -298,8 +299,9 @@ def train_from_config_file(path, run_dir, data=None, *, resume=True, progress=Tr
     if data is None and data_path is not None and task is not None:
         raise ValueError(f"{path}: give either \"data\" or \"task\", not both")
     if data is None and task is not None:
-        from stitch_jax.envs.suite import load_suite
-        data = load_suite(task).dataset()
+        if task_data is None:
+            raise ValueError(f"{path}: the config names task {task!r}; pass task_data= to resolve its dataset")
+        data = task_data(task)
     data = data_path if data is None else data
     if data is None:
         raise ValueError(f"{path}: no training data: give a \"data\" npz path or a \"task\" in the config, or "

@@ -4,5 +4,5 @@ from stitch_jax._lazy import lazy_namespace
 
 __getattr__, __dir__ = lazy_namespace(__name__, {
     "StitchOPE": "stitch",
-    "Estimator": "base",
+    "Estimator": "base", "BatchedEstimator": "base", "evaluate": "base",
 })

@@ -1,19 +1,32 @@
-"""The one estimator interface, and shared checks on stacked target-policy parameters.
+"""The one estimator interface and its shared scaffolding: batching over trials × policies, keys, compile cache,
+non-finite report, and `evaluate` on a suite.
 
 Every off-policy estimator is fitted once (to the offline dataset, and whatever models it needs), then answers
 
     estimator.estimate(target_params, key, trials=K) -> np.ndarray [K, P]
 
 for a stack of P target policies (`target_params`: one params pytree with a leading axis [P, ...] on every leaf, all
-of the estimator's `target_policy` architecture). Trials differ only by key: the same key gives the same values.
-The horizon and discount are fixed at fit time. Each estimator documents its assumptions (known behavior policy or
-a behavior-cloned one, need for target densities or only scores, learned or true reward, termination model).
+of the estimator's `target_policy` architecture). Trials differ only by key: trial k uses `fold_in(key, k)` and
+policy p within it `fold_in(trial_key, p)`, so a trial's values do not depend on how many trials or policies are
+evaluated with it. The horizon and discount are fixed at fit time. Each estimator documents its assumptions (known
+behavior policy or a behavior-cloned one, need for target densities or only scores, learned or true reward,
+termination model).
+
+`BatchedEstimator` is the base class that gives all of that: a subclass supplies its `fit` (classmethod) and the
+pure per-(trial, policy) function `sample_values(models, dynamic, params, key) -> (values [N], first_bad [])`, and
+the base runs every (trial, policy) pair in one flat vmap inside one jitted, cached program.
 """
 
+from __future__ import annotations
+
+import time
 from typing import Protocol, runtime_checkable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+
+from stitch_jax.keys import as_prng_key
 
 
 @runtime_checkable
@@ -62,3 +75,145 @@ def num_policies(policy, params) -> int:
                 raise ValueError(f"target params leaf {i} has shape {tuple(np.shape(g))}, expected "
                                  f"(P,) + {tuple(w.shape)} for {type(policy).__name__}")
     return int(sizes.pop())
+
+
+def partition(tree):
+    """Split a pytree into its array leaves (traced jit arguments) and a rebuild function closing over the rest."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    is_array = [isinstance(leaf, (jax.Array, np.ndarray)) for leaf in leaves]
+    arrays = [leaf for leaf, a in zip(leaves, is_array) if a]
+    static = [None if a else leaf for leaf, a in zip(leaves, is_array)]
+
+    def rebuild(dynamic):
+        it = iter(dynamic)
+        return jax.tree_util.tree_unflatten(treedef, [next(it) if a else s for a, s in zip(is_array, static)])
+
+    return arrays, rebuild
+
+
+def first_nonfinite(values) -> jax.Array:
+    """Index of the first non-finite entry of `values [N]`, or -1 (int32 []): the default `first_bad` report."""
+    bad = ~jnp.isfinite(values)
+    return jnp.where(bad.any(), jnp.argmax(bad), -1).astype(jnp.int32)
+
+
+def trial_policy_keys(key, trials: int, n_policies: int) -> jax.Array:
+    """The key scheme: `[trials, P, 2]` with entry (k, p) = fold_in(fold_in(key, k), p)."""
+    trial_keys = jax.vmap(jax.random.fold_in, (None, 0))(as_prng_key(key), jnp.arange(trials))
+    return jax.vmap(lambda k: jax.vmap(jax.random.fold_in, (None, 0))(k, jnp.arange(n_policies)))(trial_keys)
+
+
+class BatchedEstimator:
+    """Base class of every estimator: one jitted program evaluates all trials × target policies.
+
+    A subclass sets `name` and `target_policy`, and implements
+    - `model_tree()`: the fitted models as a pytree (array leaves become traced arguments of the compiled program,
+      anything else is static), default `()`;
+    - `dynamic_args()`: numbers passed on every call without recompiling (e.g. γ, guidance scales), default `()`;
+    - `sample_values(models, dynamic, params, key) -> (values [N], first_bad int32 [])` for one target policy's
+      params and one key: N per-sample values whose mean is the estimate, and the position of the first
+      non-finite quantity (−1 when all are finite; `first_nonfinite(values)` is the plain choice) that the
+      error message reports; `bad_what` names that position (e.g. "step").
+    """
+
+    name = "estimator"
+    target_policy = None
+    bad_what = "sample"
+
+    def model_tree(self):
+        return ()
+
+    def dynamic_args(self):
+        return ()
+
+    def sample_values(self, models, dynamic, params, key):
+        raise NotImplementedError(f"{type(self).__name__} must implement sample_values")
+
+    # ------------------------------------------------------------------ the jitted program
+    def _program_state(self):
+        if "_batched_state" not in self.__dict__:
+            arrays, rebuild = partition(self.model_tree())
+            self._batched_state = (arrays, rebuild, jax.jit(self._batched_values), {})
+        return self._batched_state
+
+    def _batched_values(self, model_arrays, dynamic, target_params, keys):
+        """keys [K, P, 2] -> (values [K, P, N], first_bad [K, P]) in one flat vmap over the K·P pairs."""
+        models = self._program_state()[1](model_arrays)
+        K, P = keys.shape[:2]
+        params = jax.tree_util.tree_map(
+            lambda x: jnp.broadcast_to(x[None], (K,) + x.shape).reshape((K * P,) + x.shape[1:]), target_params)
+        values, bad = jax.vmap(self.sample_values, (None, None, 0, 0))(models, dynamic, params,
+                                                                         keys.reshape((K * P,) + keys.shape[2:]))
+        return values.reshape((K, P) + values.shape[1:]), bad.reshape(K, P)
+
+    def _args(self, target_params, key, trials):
+        trials = check_trials(trials)
+        P = num_policies(self.target_policy, target_params)
+        target_params = jax.tree_util.tree_map(jnp.asarray, target_params)
+        dynamic = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), self.dynamic_args())
+        return (self._program_state()[0], dynamic, target_params, trial_policy_keys(key, trials, P))
+
+    def _executable(self, args):
+        cache = self._program_state()[3]
+        signature = jax.tree_util.tree_structure(args), tuple(
+            (np.shape(x), jnp.result_type(x)) for x in jax.tree_util.tree_leaves(args))
+        if signature not in cache:
+            cache[signature] = self._program_state()[2].lower(*args).compile()
+        return cache[signature]
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def n_compiled(self) -> int:
+        """How many compiled estimate programs are cached (one per distinct trials / param shapes)."""
+        return len(self._program_state()[3])
+
+    def compile(self, target_params, trials: int = 1) -> float:
+        """Compile the estimate program for these target-param shapes and `trials`; returns seconds taken.
+
+        Later `estimate` calls with the same shapes reuse it (no tracing, no compilation).
+        """
+        args = self._args(target_params, jax.random.PRNGKey(0), trials)
+        started = time.perf_counter()
+        self._executable(args)
+        return time.perf_counter() - started
+
+    def estimate_samples(self, target_params, key, trials: int = 1) -> np.ndarray:
+        """Per-sample values `[trials, P, N]` (for standard errors); see `estimate`."""
+        args = self._args(target_params, key, trials)
+        values, first_bad = jax.device_get(self._executable(args)(*args))
+        bad = np.argwhere(first_bad >= 0)
+        if bad.size:
+            trial, policy = (int(i) for i in bad[0])
+            raise ValueError(
+                f"{self.name}: non-finite value (NaN/inf) for target policy {policy} (trial {trial}) at "
+                f"{self.bad_what} {int(first_bad[trial, policy])}; {len(bad)} (trial, policy) pairs affected")
+        return np.asarray(values)
+
+    def estimate(self, target_params, key, trials: int = 1) -> np.ndarray:
+        """Values `[trials, P]`: the mean of `sample_values` for each target policy and trial.
+
+        target_params: one params pytree for `target_policy` with a leading axis [P, ...]. Wrong shapes, or a
+        non-finite value (reported with the policy and trial index and where it arose), raise ValueError.
+        """
+        return self.estimate_samples(target_params, key, trials).mean(axis=-1)
+
+
+def evaluate(estimator, suite, key, trials: int = 5, top_k: int = 2) -> dict:
+    """Run `estimator` on every target of `suite` and score it against the suite's oracle.
+
+    Returns a JSON-ready dict: `name`, `estimates` `[trials, P]` (list of lists), `oracle` values, `metrics`
+    (`stitch_jax.metrics.summarize`: log-RMSE, Spearman, Regret@1 and Regret@k as mean ± SE over trials), and
+    `compile_s` / `estimate_s` (seconds; compile is 0 for estimators without a `compile` method).
+    """
+    from stitch_jax import metrics
+
+    trials = check_trials(trials)
+    compile_s = 0.0
+    if callable(getattr(estimator, "compile", None)):
+        compile_s = float(estimator.compile(suite.target_params, trials))
+    started = time.perf_counter()
+    estimates = np.asarray(estimator.estimate(suite.target_params, key, trials=trials), np.float64)
+    estimate_s = time.perf_counter() - started
+    return {"name": estimator.name, "estimates": estimates.tolist(), "oracle": suite.oracle_values.tolist(),
+            "metrics": metrics.summarize(suite.oracle_values, estimates, top_k=top_k), "compile_s": compile_s,
+            "estimate_s": estimate_s}

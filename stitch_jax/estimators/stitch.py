@@ -8,8 +8,8 @@ mean over samples of Σ_{t<T_gen} γᵗ r̂(s_t, a_t) over alive rows (`stitch_j
 last step).
 
 All target policies × trials run in one jitted, vmapped call, compiled once per (trials, P) and cached on the
-instance. Trial k uses `fold_in(key, k)` and policy p within it `fold_in(trial_key, p)`, so a trial's values do
-not depend on how many trials or policies are evaluated with it.
+instance (`stitch_jax.estimators.base.BatchedEstimator`). Trial k uses `fold_in(key, k)` and policy p within it
+`fold_in(trial_key, p)`, so a trial's values do not depend on how many trials or policies are evaluated with it.
 
 Assumptions: the behavior policy is known (or behavior-cloned by `fit`) and only its score is used; target
 policies need a score (`stitch_jax.policies.score` mode "autodiff" needs a density, "reference" only a mean
@@ -18,7 +18,6 @@ termination uses the task's predicate on generated raw states (none without a ta
 """
 
 import os
-import time
 from typing import Callable
 
 import jax
@@ -27,25 +26,11 @@ import numpy as np
 
 from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.stitch import Rollouts, discounted_returns, stitch
-from stitch_jax.estimators.base import check_trials, num_policies
+from stitch_jax.estimators.base import BatchedEstimator
 from stitch_jax.keys import as_prng_key
 from stitch_jax.policies.scores import MODES, score
 
 RETURNS = ("full", "reference")
-
-
-def _partition(tree):
-    """Split a pytree into its array leaves (traced jit arguments) and a rebuild function closing over the rest."""
-    leaves, treedef = jax.tree_util.tree_flatten(tree)
-    is_array = [isinstance(leaf, (jax.Array, np.ndarray)) for leaf in leaves]
-    arrays = [leaf for leaf, a in zip(leaves, is_array) if a]
-    static = [None if a else leaf for leaf, a in zip(leaves, is_array)]
-
-    def rebuild(dynamic):
-        it = iter(dynamic)
-        return jax.tree_util.tree_unflatten(treedef, [next(it) if a else s for a, s in zip(is_array, static)])
-
-    return arrays, rebuild
 
 
 def _as_reward(reward):
@@ -74,7 +59,7 @@ def first_nonfinite_step(rollouts: Rollouts, rewards):
     return jnp.min(steps).astype(jnp.int32)
 
 
-class StitchOPE:
+class StitchOPE(BatchedEstimator):
     """STITCH-OPE estimator for stacked target policies of one architecture (see the module doc).
 
     diffusion: a TrainedDiffusion. reward: anything with `predict(obs [..., S], act [..., A]) -> [...]` (RewardModel,
@@ -94,6 +79,7 @@ class StitchOPE:
     """
 
     name = "stitch"
+    bad_what = "step"
 
     def __init__(self, diffusion, reward, target_policy, *, behavior=None, guidance: GuidanceConfig | None = None,
                  T_gen: int | None = None, n_samples: int = 50, gamma: float | None = None,
@@ -149,11 +135,7 @@ class StitchOPE:
         self.init_states = None if init_states is None else jnp.asarray(init_states)
         self.is_terminal = is_terminal if is_terminal is not None else (task.is_terminal if task else None)
 
-        models = (self.diffusion, self.reward, None if behavior is None else behavior[1], self.init_states)
-        self._model_arrays, self._rebuild_models = _partition(models)
-        self._run = jax.jit(self._values_and_checks)
         self._rollouts = jax.jit(self._sample_rollouts)
-        self._compiled = {}
 
     # ------------------------------------------------------------------ construction from data
     @classmethod
@@ -199,10 +181,18 @@ class StitchOPE:
             kwargs.setdefault("init_states", transitions.observations[transitions.episode_starts()])
         return cls(diffusion, reward, target_policy, behavior=behavior, guidance=guidance, task=task, **kwargs)
 
-    # ------------------------------------------------------------------ the jitted program
-    def _one(self, models, guidance, gamma, params, key):
-        """Per-sample returns [N], first non-finite step [] and rollouts of one target policy and trial key."""
-        diffusion, reward, behavior_params, pool = self._rebuild_models(models)
+    # ------------------------------------------------------------------ the per-(trial, policy) program
+    def model_tree(self):
+        return (self.diffusion, self.reward, None if self.behavior is None else self.behavior[1], self.init_states)
+
+    def dynamic_args(self):
+        """Guidance numbers and γ, float32 on every call: new values reuse the compiled program."""
+        return (self.guidance, self.gamma)
+
+    def _one(self, models, dynamic, params, key):
+        """Per-sample returns [N], first non-finite step [] (T_gen if none) and rollouts of one policy and key."""
+        diffusion, reward, behavior_params, pool = models
+        guidance, gamma = dynamic
         k_init, k_stitch = jax.random.split(key)
         if self.task is not None:
             init = jax.vmap(self.task.reset)(jax.random.split(k_init, self.n_samples)).obs
@@ -223,81 +213,17 @@ class StitchOPE:
         returns = discounted_returns(rewards, rollouts.alive, gamma, reference=self.returns == "reference")
         return returns, first_nonfinite_step(rollouts, rewards), rollouts
 
-    def _all(self, models, guidance, gamma, target_params, trial_keys):
-        """Every (trial, policy) pair in one flat vmap (one batch axis compiles faster than nested vmaps).
+    def sample_values(self, models, dynamic, params, key):
+        returns, first_bad, _ = self._one(models, dynamic, params, key)
+        return returns, jnp.where(first_bad < self.T_gen, first_bad, -1)
 
-        trial_keys [K] -> outputs of `_one` with leading axes [K, P]; pair (k, p) uses fold_in(trial_keys[k], p).
-        """
-        K = trial_keys.shape[0]
-        P = jax.tree_util.tree_leaves(target_params)[0].shape[0]
-        keys = jax.vmap(lambda k: jax.vmap(jax.random.fold_in, (None, 0))(k, jnp.arange(P)))(trial_keys)
-        params = jax.tree_util.tree_map(
-            lambda x: jnp.broadcast_to(x[None], (K,) + x.shape).reshape((K * P,) + x.shape[1:]), target_params)
-        out = jax.vmap(self._one, (None, None, None, 0, 0))(models, guidance, gamma, params,
-                                                            keys.reshape((K * P,) + keys.shape[2:]))
-        return jax.tree_util.tree_map(lambda x: x.reshape((K, P) + x.shape[1:]), out)
-
-    def _values_and_checks(self, models, guidance, gamma, target_params, trial_keys):
-        """-> per-sample returns [K, P, N], first non-finite step [K, P]."""
-        returns, first_bad, _ = self._all(models, guidance, gamma, target_params, trial_keys)
-        return returns, first_bad
-
-    def _sample_rollouts(self, models, guidance, gamma, target_params, trial_key):
-        rollouts = self._all(models, guidance, gamma, target_params, trial_key[None])[2]
-        return jax.tree_util.tree_map(lambda x: x[0], rollouts)
+    def _sample_rollouts(self, model_arrays, dynamic, target_params, keys):
+        """keys [P, 2] -> rollouts of each policy with its key, arrays [P, N, T_gen, ...]."""
+        models = self._program_state()[1](model_arrays)
+        return jax.vmap(lambda p, k: self._one(models, dynamic, p, k)[2])(target_params, keys)
 
     # ------------------------------------------------------------------ public API
-    def _args(self, target_params, key, trials):
-        trials = check_trials(trials)
-        num_policies(self.target_policy, target_params)
-        target_params = jax.tree_util.tree_map(jnp.asarray, target_params)
-        trial_keys = jax.vmap(jax.random.fold_in, (None, 0))(as_prng_key(key), jnp.arange(trials))
-        return (self._model_arrays, self._guidance_arg(), jnp.float32(self.gamma), target_params, trial_keys)
-
-    def _guidance_arg(self):
-        """Guidance numbers as float32 arrays, so Python floats and arrays hit the same compiled program."""
-        return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), self.guidance)
-
-    def _executable(self, args):
-        signature = jax.tree_util.tree_structure(args), tuple(
-            (np.shape(x), jnp.result_type(x)) for x in jax.tree_util.tree_leaves(args))
-        if signature not in self._compiled:
-            self._compiled[signature] = self._run.lower(*args).compile()
-        return self._compiled[signature]
-
-    def compile(self, target_params, trials: int = 1) -> float:
-        """Compile the estimate program for these target-param shapes and `trials`; returns seconds taken.
-
-        Later `estimate` calls with the same shapes reuse it (no tracing, no compilation).
-        """
-        args = self._args(target_params, jax.random.PRNGKey(0), trials)
-        started = time.perf_counter()
-        self._executable(args)
-        return time.perf_counter() - started
-
-    def estimate_samples(self, target_params, key, trials: int = 1) -> np.ndarray:
-        """Per-sample discounted returns `[trials, P, n_samples]` (for standard errors); see `estimate`."""
-        args = self._args(target_params, key, trials)
-        returns, first_bad = jax.device_get(self._executable(args)(*args))
-        bad = np.argwhere(first_bad < self.T_gen)
-        if bad.size:
-            trial, policy = (int(i) for i in bad[0])
-            raise ValueError(
-                f"non-finite value (NaN/inf) in the rollouts of target policy {policy} (trial {trial}) at step "
-                f"{int(first_bad[trial, policy])}; {len(bad)} (trial, policy) pairs affected")
-        return np.asarray(returns)
-
-    def estimate(self, target_params, key, trials: int = 1) -> np.ndarray:
-        """Values `[trials, P]`: the mean over `n_samples` stitched rollouts of each target policy and trial.
-
-        target_params: one params pytree for `target_policy` with a leading axis [P, ...]. Wrong shapes, or a
-        non-finite value in a rollout (reported with the policy index and first step), raise ValueError.
-        """
-        return self.estimate_samples(target_params, key, trials).mean(axis=-1)
-
     def rollouts(self, target_params, key) -> Rollouts:
         """The rollouts of one trial (trial index 0 of `estimate` with the same key): arrays `[P, N, T_gen, ...]`."""
-        num_policies(self.target_policy, target_params)
-        trial_key = jax.random.fold_in(as_prng_key(key), 0)
-        return self._rollouts(self._model_arrays, self._guidance_arg(), jnp.float32(self.gamma),
-                              jax.tree_util.tree_map(jnp.asarray, target_params), trial_key)
+        model_arrays, dynamic, target_params, keys = self._args(target_params, key, 1)
+        return self._rollouts(model_arrays, dynamic, target_params, keys[0])

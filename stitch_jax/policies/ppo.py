@@ -19,7 +19,9 @@ plain GaussianPolicy params evaluated on raw observations.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import pathlib
 import time
 from typing import Any, NamedTuple
 
@@ -341,15 +343,68 @@ class _PPO:
         return runner, self.export_policy(runner), ret_sum.sum(), n_done.sum()
 
 
+class TrainingInterrupted(Exception):
+    """`train_ppo` stopped at its `deadline` after saving its state: call again with the same arguments."""
+
+
+_STATE_VERSION = 1
+
+
+def _state_config(config: PPOConfig, snapshot_every: int, n_snapshots: int, done: int) -> dict:
+    return {"version": _STATE_VERSION, "ppo": config.to_dict(), "snapshot_every": snapshot_every,
+            "n_snapshots": n_snapshots, "updates_done": done}
+
+
+def _save_state(path, runner, snapshots, records, config, snapshot_every, done) -> None:
+    from stitch_jax import checkpoint
+
+    tree = {"runner": runner, "snapshots": jax.tree.map(lambda *xs: jnp.stack(xs), *snapshots),
+            "records": np.asarray(records, np.float64)}
+    checkpoint.save(path, tree, _state_config(config, snapshot_every, len(snapshots), done))
+
+
+def _load_state(path, ppo: "_PPO", config: PPOConfig, snapshot_every: int, key):
+    """(runner, snapshots list, records list, updates done) from a `_save_state` checkpoint, or None if absent;
+    ValueError when it was written by another config."""
+    from stitch_jax import checkpoint
+
+    path = pathlib.Path(path)
+    if not (path / "config.json").exists():
+        return None
+    stored = json.loads((path / "config.json").read_text())
+    want = _state_config(config, snapshot_every, stored.get("n_snapshots"), stored.get("updates_done"))
+    if stored != want:
+        diff = sorted(k for k in want if stored.get(k) != want[k])
+        raise ValueError(f"PPO checkpoint {path} was written by another run (differs in {diff}); delete it or "
+                         "train without resume")
+    k = stored["n_snapshots"]
+    runner_like = jax.eval_shape(ppo.init, key)
+    snap_like = jax.eval_shape(lambda: ppo.policy.init_stack(jax.random.PRNGKey(0), k))
+    like = {"runner": runner_like, "snapshots": snap_like,
+            "records": np.zeros((k, 5), np.float64)}
+    tree, _ = checkpoint.restore(path, like=like)
+    runner = jax.tree.map(jnp.asarray, tree["runner"])
+    snapshots = [jax.tree.map(lambda a, i=i: jnp.asarray(a[i]), tree["snapshots"]) for i in range(k)]
+    records = [(int(r[0]), int(r[1]), float(r[2]), int(r[3]), float(r[4])) for r in tree["records"]]
+    return runner, snapshots, records, stored["updates_done"]
+
+
 def train_ppo(task, config: PPOConfig, key, snapshot_every: int | None = None, progress: bool = True,
-              max_seconds: float | None = None, max_updates: int | None = None):
+              max_seconds: float | None = None, max_updates: int | None = None, *, checkpoint_dir=None,
+              checkpoint_every_s: float = 60.0, deadline: float | None = None):
     """Train a tanh-Gaussian actor on `task` with PPO.
 
     Snapshots are taken at update 0 (the initial policy) and after every `snapshot_every` updates (default: 20
     snapshots after init over `config.num_updates`); a last partial chunk runs if `snapshot_every` does not divide
     `num_updates` (one extra compile). With `max_seconds`, training stops after the first chunk that ends past
-    that wall time (the log says how far it got); `max_updates` stops after that many updates, which replays a
-    time-capped run exactly (the learning-rate schedule always spans `config.num_updates`).
+    that wall time of training (summed over resumed runs; the log says how far it got); `max_updates` stops after
+    that many updates, which replays a time-capped run exactly (the learning-rate schedule always spans
+    `config.num_updates`).
+
+    With `checkpoint_dir`, the whole training state (runner with env states and key, snapshots, log) is saved there
+    (orbax, atomically) after a chunk once `checkpoint_every_s` seconds have passed since the last save, and at the
+    end; a later call with the same arguments resumes from it and gives the same result as an uninterrupted run.
+    `deadline` (a `time.perf_counter()` value) saves and raises `TrainingInterrupted` after the first chunk past it.
 
     Returns `(params, snapshots, log)`: final GaussianPolicy params (raw obs), snapshots stacked `[K, ...]`
     (`snapshots[-1]` = `params`), and a `PPOLog` of `[K]` arrays. `config.policy(task)` evaluates them.
@@ -365,14 +420,22 @@ def train_ppo(task, config: PPOConfig, key, snapshot_every: int | None = None, p
     if n_run % snapshot_every:
         chunks.append(n_run % snapshot_every)
     ppo = _PPO(task, config)
-    runner = jax.jit(ppo.init)(key)
+    restored = None if checkpoint_dir is None else _load_state(checkpoint_dir, ppo, config, snapshot_every, key)
+    if restored is None:
+        runner = jax.jit(ppo.init)(key)
+        snapshots = [ppo.export_policy(runner)]
+        records = [(0, 0, float("nan"), 0, 0.0)]
+        done = 0
+    else:
+        runner, snapshots, records, done = restored
     run_chunk = jax.jit(ppo.run_updates, static_argnums=1)
-    snapshots = [ppo.export_policy(runner)]
-    records = [(0, 0, float("nan"), 0, 0.0)]
-    start, done = time.perf_counter(), 0
-    bar = tqdm(total=n_run * config.steps_per_update, unit="step", unit_scale=True, disable=not progress,
-               desc=f"ppo {task.name}")
-    for n in chunks:
+    elapsed = records[-1][4]
+    stopped = elapsed > max_seconds if max_seconds is not None and done else False
+    start, last_save = time.perf_counter() - elapsed, time.perf_counter()
+    bar = tqdm(total=n_run * config.steps_per_update, initial=done * config.steps_per_update, unit="step",
+               unit_scale=True, disable=not progress, desc=f"ppo {task.name}")
+    remaining = chunks[len(snapshots) - 1:]
+    for n in remaining if not stopped else []:
         runner, snap, ret_sum, n_done = run_chunk(runner, n)
         ret_sum, n_done = float(ret_sum), int(n_done)
         done += n
@@ -381,8 +444,18 @@ def train_ppo(task, config: PPOConfig, key, snapshot_every: int | None = None, p
         records.append((done, done * config.steps_per_update, mean_ret, n_done, time.perf_counter() - start))
         bar.update(n * config.steps_per_update)
         bar.set_postfix(ret=f"{mean_ret:.1f}", upd=f"{done}/{n_updates}")
-        if max_seconds is not None and time.perf_counter() - start > max_seconds and done < n_run:
+        finished = done >= n_run or (max_seconds is not None and time.perf_counter() - start > max_seconds)
+        now = time.perf_counter()
+        if checkpoint_dir is not None and (finished or now - last_save >= checkpoint_every_s
+                                           or (deadline is not None and now > deadline)):
+            _save_state(checkpoint_dir, runner, snapshots, records, config, snapshot_every, done)
+            last_save = time.perf_counter()
+        if finished:
             break
+        if deadline is not None and now > deadline:
+            bar.close()
+            raise TrainingInterrupted(f"PPO on {task.name} stopped at update {done}/{n_run} (deadline); state saved "
+                                      f"in {checkpoint_dir}" if checkpoint_dir else f"PPO stopped at update {done}")
     bar.close()
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *snapshots)
     cols = list(zip(*records))

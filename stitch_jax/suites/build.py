@@ -1,0 +1,293 @@
+"""Building a benchmark suite, resumably: PPO ladder, screening, oracle, ladder and behavior, dataset statistics.
+
+`build_suite(recipe, out_root)`
+1. trains PPO on the task, keeping snapshots along training (snapshot 0 = the initial, near-random policy);
+2. screens every snapshot with `screen_rollouts` rollouts;
+3. takes as candidates the `candidates_per_target` snapshots whose screened values are nearest to each of the
+   `n_targets` evenly spaced levels between the worst and best screened value, plus the `behavior_candidates`
+   nearest to the behavior level (`screen_candidates`), and evaluates them with the oracle (`oracle_rollouts`
+   rollouts each at the evaluation horizon, discount γ) — screening values are too noisy (and the best of many is
+   biased upwards) to pick the ladder from directly;
+4. picks the ladder from the candidates' oracle values (`select_ladder`: distinct, evenly spread, worst to best)
+   and the behavior policy among the other candidates (`select_behavior`: nearest to one third of the range);
+5. generates the behavior dataset to record its normaliser statistics, and writes `out_root/<task>/`:
+
+    policies/          orbax checkpoint of the target params, stacked [n_targets, ...], ordered by oracle value
+    behavior/          orbax checkpoint of the behavior params
+    oracle.json        per-target and behavior mean discounted return, standard error, n, horizon, gamma
+    normalizer.json    mean/std over concat(obs, act) of the behavior dataset (D = S + A) and dataset summary
+    recipe.json        recipe, policy spec, snapshot indices, PPO training log, timings, device
+    README.md          the ladder's table of true values, spread and behavior position, build times
+    ladder.png         oracle value per target with SE bars, the behavior's value marked
+    training_curve.png PPO training return against env steps, ladder and behavior snapshots marked
+
+Resumable: every stage keeps its state under `work_dir` (default `runs/suite-build/<task>`): PPO's whole training
+state as an orbax checkpoint at least every `checkpoint_every_s` seconds, then `screen.json` and `oracle.json` as
+each stage ends. `resume=True` continues from there and gives the same suite as an uninterrupted build (same
+keys, same chunks); a `deadline` (a `time.perf_counter()` value) saves and raises `BuildInterrupted` at the next
+stage boundary or PPO chunk past it. Without `resume`, the work directory is cleared first.
+
+Datasets are not stored: `Suite.dataset()` regenerates them from the recipe's seed (`make_dataset`).
+"About 1/3 of the best return" is defined on the min–max scale of the candidates' true values,
+v_min + (v_max − v_min)/3 (v_min, v_max = worst and best target), because returns can be negative (pendulum),
+where "a third of the best" means nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+import shutil
+import time
+
+import jax
+import numpy as np
+
+from stitch_jax.suites.recipe import DEFAULT_ROOT, STREAMS, SuiteRecipe, stream_key
+from stitch_jax.suites.selection import gap_ratio, screen_candidates, select_behavior, select_ladder
+
+DEFAULT_WORK_ROOT = "runs/suite-build"
+CHECKPOINT_EVERY_S = 60.0
+
+
+class BuildInterrupted(Exception):
+    """The build stopped at its deadline with its state saved; run it again with `resume=True` (`--resume`)."""
+
+
+def _mean_se(returns) -> tuple[np.ndarray, np.ndarray]:
+    r = np.asarray(returns, np.float64)
+    if not np.isfinite(r).all():
+        raise ValueError("oracle rollouts produced non-finite returns")
+    return r.mean(1), r.std(1, ddof=1) / math.sqrt(r.shape[1])
+
+
+def _take(tree, idx):
+    return jax.tree.map(lambda a: a[np.asarray(idx)], tree)
+
+
+def _json_float(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _fmt(x) -> str:
+    return "–" if x is None or not math.isfinite(x) else f"{x:.1f}"
+
+
+def behavior_offset(oracle: dict, fraction: float) -> float:
+    """Distance of the behavior's value from v_min + fraction (v_max − v_min), as a fraction of the ladder range."""
+    lo, hi = min(oracle["mean"]), max(oracle["mean"])
+    return abs(oracle["behavior_mean"] - (lo + fraction * (hi - lo))) / (hi - lo)
+
+
+def _readme(task: str, recipe: SuiteRecipe, oracle: dict, ladder: dict, timings: dict, device: str) -> str:
+    best = max((r for r in ladder["train_return"] if r is not None), default=float("nan"))
+    rows = [f"# Suite `{task}`", "",
+            f"Recipe version {recipe.version}, seed {recipe.seed}. PPO: {ladder['ppo_env_steps']:,} env steps "
+            f"({ladder['ppo_updates']} updates, {ladder['n_snapshots']} snapshots screened with "
+            f"{recipe.screen_rollouts} rollouts each, {len(ladder['candidates'])} candidates evaluated by the "
+            f"oracle). Oracle: {oracle['n']} rollouts per policy, horizon {oracle['horizon']}, γ = {oracle['gamma']}; "
+            "true value = mean discounted return ± standard error, with stochastic tanh-Gaussian actions. Training "
+            "return: mean undiscounted return (episodes of at most "
+            f"{recipe.ppo.episode_length or 'the task’s'} steps) of the PPO training episodes that ended in the "
+            "chunk of updates before the snapshot (– if none ended); best training return "
+            f"{_fmt(best)}.", "",
+            "| target | snapshot | PPO env steps | training return | screened value | true value ± SE |",
+            "|---:|---:|---:|---:|---:|---:|"]
+    names = [str(i) for i in range(len(ladder["targets"]))] + ["behavior"]
+    snaps = ladder["targets"] + [ladder["behavior"]]
+    values = list(zip(oracle["mean"], oracle["se"])) + [(oracle["behavior_mean"], oracle["behavior_se"])]
+    for name, s, (v, e) in zip(names, snaps, values):
+        rows.append(f"| {name} | {s} | {ladder['env_steps'][s]:,} | {_fmt(ladder['train_return'][s])} | "
+                    f"{ladder['screen'][s]:.2f} | {v:.2f} ± {e:.2f} |")
+    level = min(oracle["mean"]) + recipe.behavior_fraction * (max(oracle["mean"]) - min(oracle["mean"]))
+    rows += ["", f"Spread: largest gap between neighbouring targets / median gap = {gap_ratio(oracle['mean']):.2f} "
+             "(rule: ≤ 2.5).", "",
+             f"Behavior: the non-target candidate whose true value is closest to v_min + (v_max − v_min)·"
+             f"{recipe.behavior_fraction:.3g} = {level:.2f} (v_min, v_max: worst and best target); it sits "
+             f"{100 * behavior_offset(oracle, recipe.behavior_fraction):.1f} % of the range from that level. The "
+             f"dataset (not stored) is regenerated with `load_suite(task).dataset()` "
+             f"({recipe.dataset_transitions:,} transitions).", "",
+             "![ladder](ladder.png) ![training curve](training_curve.png)", "",
+             f"Built on {device}. Build wall times (s, summed over resumed runs): "
+             + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), ""]
+    return "\n".join(rows)
+
+
+def _figures(out: pathlib.Path, task: str, oracle: dict, ladder: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    n = len(oracle["mean"])
+    ax.errorbar(np.arange(n), oracle["mean"], yerr=oracle["se"], fmt="o", capsize=3, label="target (oracle ± SE)")
+    ax.axhline(oracle["behavior_mean"], color="tab:red", ls="--",
+               label=f"behavior {oracle['behavior_mean']:.1f} ± {oracle['behavior_se']:.1f}")
+    ax.set_xticks(np.arange(n))
+    ax.set_xlabel("target (sorted by oracle value)")
+    ax.set_ylabel(f"discounted return (γ={oracle['gamma']}, H={oracle['horizon']})")
+    ax.set_title(f"{task}: policy ladder")
+    ax.legend(loc="upper left")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "ladder.png")
+    plt.close(fig)
+
+    steps = np.asarray(ladder["env_steps"], np.float64)
+    ret = np.array([np.nan if r is None else r for r in ladder["train_return"]])
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    ax.plot(steps / 1e6, ret, "-", color="0.4", label="training return")
+    t, b = ladder["targets"], ladder["behavior"]
+    ax.plot(steps[t] / 1e6, ret[t], "o", label="ladder snapshots")
+    ax.plot(steps[b] / 1e6, ret[b], "s", color="tab:red", label="behavior snapshot")
+    ax.set_xlabel("PPO env steps (M)")
+    ax.set_ylabel("undiscounted training return")
+    ax.set_title(f"{task}: PPO training")
+    ax.legend(loc="upper left")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "training_curve.png")
+    plt.close(fig)
+
+
+def policy_spec(policy) -> dict:
+    """The GaussianPolicy constructor arguments recorded in recipe.json."""
+    return {"obs_dim": policy.obs_dim, "act_dim": policy.act_dim, "hidden": list(policy.hidden),
+            "squash": policy.squash, "activation": policy.activation, "log_std_min": policy.log_std_min,
+            "log_std_max": policy.log_std_max}
+
+
+class _Work:
+    """The build's work directory: the recipe it belongs to, stage results as JSON, accumulated timings."""
+
+    def __init__(self, path: pathlib.Path, recipe: SuiteRecipe, resume: bool):
+        self.path = path
+        if not resume and path.exists():
+            shutil.rmtree(path)
+        path.mkdir(parents=True, exist_ok=True)
+        stored = self.read("recipe")
+        if stored is None:
+            self.write("recipe", recipe.to_dict())
+        elif stored != json.loads(json.dumps(recipe.to_dict())):
+            diff = sorted(k for k, v in json.loads(json.dumps(recipe.to_dict())).items() if stored.get(k) != v)
+            raise ValueError(f"cannot resume: the build state in {path} belongs to another recipe (differs in "
+                             f"{diff}); build without --resume to start over")
+        self.timings = self.read("timings") or {}
+
+    def read(self, name: str):
+        f = self.path / f"{name}.json"
+        return json.loads(f.read_text()) if f.exists() else None
+
+    def write(self, name: str, obj) -> None:
+        tmp = self.path / f".{name}.json.tmp"
+        tmp.write_text(json.dumps(obj, indent=2))
+        tmp.replace(self.path / f"{name}.json")
+
+    def timed(self, name: str, fn, *args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return jax.block_until_ready(fn(*args, **kwargs))
+        finally:
+            self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+            self.write("timings", self.timings)
+
+
+def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = True, *, work_dir=None,
+                resume: bool = False, deadline: float | None = None,
+                checkpoint_every_s: float = CHECKPOINT_EVERY_S):
+    """Train, select, evaluate and write `out_root/<recipe.task>/`; returns the loaded `Suite` (see module doc)."""
+    from stitch_jax import checkpoint
+    from stitch_jax.data.normalize import Normalizer
+    from stitch_jax.envs.dataset import make_dataset
+    from stitch_jax.envs.registry import make_task
+    from stitch_jax.envs.rollout import rollout_returns
+    from stitch_jax.policies.ppo import TrainingInterrupted, train_ppo
+    from stitch_jax.suites.load import load_suite
+
+    task = make_task(recipe.task)
+    horizon = int(recipe.eval_horizon or task.horizon)
+    gamma = float(task.gamma)
+    policy = recipe.ppo.policy(task)
+    work = _Work(pathlib.Path(work_dir or pathlib.Path(DEFAULT_WORK_ROOT) / recipe.task), recipe, resume)
+
+    def check_deadline(stage: str):
+        if deadline is not None and time.perf_counter() > deadline:
+            raise BuildInterrupted(f"suite {recipe.task}: stopped before {stage} (deadline); state in {work.path}, "
+                                   "continue with --resume")
+
+    try:
+        _, snapshots, log = work.timed("ppo", train_ppo, task, recipe.ppo, stream_key(recipe.seed, "ppo"),
+                                       snapshot_every=recipe.snapshot_every, progress=progress,
+                                       max_seconds=recipe.max_ppo_seconds, max_updates=recipe.max_ppo_updates,
+                                       checkpoint_dir=work.path / "ppo", checkpoint_every_s=checkpoint_every_s,
+                                       deadline=deadline)
+    except TrainingInterrupted as err:
+        raise BuildInterrupted(f"suite {recipe.task}: {err}; continue with --resume") from None
+    n_snap = int(log.update.size)
+    if n_snap <= recipe.n_targets:
+        raise ValueError(f"PPO stopped after {n_snap} snapshots (max_ppo_seconds={recipe.max_ppo_seconds}), fewer "
+                         f"than n_targets + 1 = {recipe.n_targets + 1}")
+
+    screen = work.read("screen")
+    if screen is None:
+        check_deadline("screening")
+        screen = np.asarray(work.timed("screen", rollout_returns, task, policy, snapshots,
+                                       stream_key(recipe.seed, "screen"), recipe.screen_rollouts, horizon=horizon,
+                                       gamma=gamma), np.float64).mean(1).tolist()
+        work.write("screen", screen)
+    screen = np.asarray(screen, np.float64)
+    candidates = screen_candidates(screen, recipe.n_targets, recipe.candidates_per_target,
+                                   recipe.behavior_fraction, recipe.behavior_candidates)
+
+    stage = work.read("oracle")
+    if stage is None:
+        check_deadline("the oracle")
+        returns = work.timed("oracle", rollout_returns, task, policy, _take(snapshots, candidates),
+                             stream_key(recipe.seed, "oracle"), recipe.oracle_rollouts, horizon=horizon, gamma=gamma)
+        mean, se = _mean_se(returns)
+        stage = {"candidates": candidates.tolist(), "mean": mean.tolist(), "se": se.tolist()}
+        work.write("oracle", stage)
+    mean, se = np.asarray(stage["mean"]), np.asarray(stage["se"])
+    pos = select_ladder(mean, recipe.n_targets)
+    b_pos = select_behavior(mean, recipe.behavior_fraction, exclude=pos)
+    ladder_idx, behavior_idx = candidates[pos], int(candidates[b_pos])
+    target_params = _take(snapshots, ladder_idx)
+    behavior_params = _take(snapshots, behavior_idx)
+    oracle = {"mean": mean[pos].tolist(), "se": se[pos].tolist(), "n": int(recipe.oracle_rollouts),
+              "horizon": horizon, "gamma": gamma, "behavior_mean": float(mean[b_pos]),
+              "behavior_se": float(se[b_pos]), "snapshots": ladder_idx.tolist(), "behavior_snapshot": behavior_idx}
+
+    check_deadline("the dataset")
+    data = work.timed("dataset", make_dataset, task, policy, behavior_params, recipe.dataset_transitions,
+                      stream_key(recipe.seed, "dataset"))
+    norm = Normalizer.for_transitions(data)
+    episodes = data.episodes()
+    normalizer = {"mean": np.asarray(norm.mean).tolist(), "std": np.asarray(norm.std).tolist(),
+                  "obs_dim": task.obs_dim, "act_dim": task.act_dim, "n_transitions": len(data),
+                  "n_episodes": int(episodes.lengths.size), "n_terminals": int(np.asarray(data.terminals).sum()),
+                  "mean_reward": float(np.asarray(data.rewards, np.float64).mean())}
+
+    ladder = {"targets": ladder_idx.tolist(), "behavior": behavior_idx, "n_snapshots": n_snap,
+              "candidates": candidates.tolist(), "candidate_mean": mean.tolist(), "candidate_se": se.tolist(),
+              "ppo_updates": int(log.update[-1]), "ppo_env_steps": int(log.env_steps[-1]),
+              "screen": screen.tolist(), "update": log.update.tolist(), "env_steps": log.env_steps.tolist(),
+              "train_return": [_json_float(x) for x in log.mean_return], "train_episodes": log.episodes.tolist(),
+              "train_wall_s": log.wall_s.tolist()}
+    spec = policy_spec(policy)
+    device = str(jax.devices()[0].device_kind)
+    record = {**recipe.to_dict(), "policy": spec, "ladder": ladder, "timings_s": dict(work.timings),
+              "streams": dict(STREAMS), "jax_version": jax.__version__, "backend": jax.default_backend(),
+              "device": device}
+    out = pathlib.Path(out_root) / recipe.task
+    out.mkdir(parents=True, exist_ok=True)
+    checkpoint.save(out / "policies", target_params, {"policy": spec, "snapshots": ladder_idx.tolist()})
+    checkpoint.save(out / "behavior", behavior_params, {"policy": spec, "snapshot": behavior_idx})
+    (out / "oracle.json").write_text(json.dumps(oracle, indent=2))
+    (out / "normalizer.json").write_text(json.dumps(normalizer, indent=2))
+    (out / "recipe.json").write_text(json.dumps(record, indent=2))
+    (out / "README.md").write_text(_readme(recipe.task, recipe, oracle, ladder, work.timings, device))
+    _figures(out, recipe.task, oracle, ladder)
+    return load_suite(recipe.task, out_root)
