@@ -4,7 +4,7 @@ import dataclasses
 import functools
 from typing import Any, Callable, Optional
 
-TASKS = ("hopper", "walker2d", "halfcheetah", "pendulum")
+TASKS = ("hopper", "walker2d", "halfcheetah", "pendulum", "acrobot")
 MJX_TASKS = ("hopper", "walker2d", "halfcheetah")
 
 
@@ -42,6 +42,10 @@ def make_task(name: str) -> TaskSpec:
         from stitch_jax.envs.pendulum import make_pendulum
 
         return make_pendulum()
+    if name == "acrobot":
+        from stitch_jax.envs.acrobot import make_acrobot
+
+        return make_acrobot()
     if name in MJX_TASKS:
         from stitch_jax.envs.mjx_tasks import make_mjx_task
 

@@ -139,10 +139,12 @@ def _figures(out: pathlib.Path, task: str, oracle: dict, ladder: dict) -> None:
     steps = np.asarray(ladder["env_steps"], np.float64)
     ret = np.array([np.nan if r is None else r for r in ladder["train_return"]])
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
-    ax.plot(steps / 1e6, ret, "-", color="0.4", label="training return")
+    ended = np.isfinite(ret)  # snapshots after chunks in which no episode ended have no return: join the rest
+    ax.plot(steps[ended] / 1e6, ret[ended], "-", color="0.4", label="training return")
     t, b = ladder["targets"], ladder["behavior"]
-    ax.plot(steps[t] / 1e6, ret[t], "o", label="ladder snapshots")
-    ax.plot(steps[b] / 1e6, ret[b], "s", color="tab:red", label="behavior snapshot")
+    on_curve = np.interp(steps, steps[ended], ret[ended]) if ended.any() else ret  # marks sit on the line
+    ax.plot(steps[t] / 1e6, on_curve[t], "o", label="ladder snapshots")
+    ax.plot(steps[b] / 1e6, on_curve[b], "s", color="tab:red", label="behavior snapshot")
     ax.set_xlabel("PPO env steps (M)")
     ax.set_ylabel("undiscounted training return")
     ax.set_title(f"{task}: PPO training")

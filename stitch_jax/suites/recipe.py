@@ -111,6 +111,11 @@ def default_recipe(task: str, seed: int = 0) -> SuiteRecipe:
     pendulum: ≈1M PPO steps (64 envs × 64 steps × 240 updates, ≈1 min on a 2-core CPU), 121 snapshots screened
     with 64 rollouts, 3 candidates per level, oracle with 500 rollouts (cheap on CPU), dataset 100k transitions
     (500 episodes of 200 steps).
+    acrobot: ≈2M PPO steps (64 envs × 64 steps × 480 updates, learning rate 1e-4, ≈75 s on a 2-core CPU) with a
+    snapshot after every update — the swing-up is learnt within the first ~40 updates, so the lower half of the
+    ladder needs that density (every 2nd update at 3e-4 left the 1/3 level with no candidate near it) — 481
+    snapshots screened with 64 rollouts, 3 candidates per level plus 4 near the behavior level, oracle with 500
+    rollouts, dataset 100k transitions.
     MJX tasks: PPO from `_MJX_PPO` (hopper 10 M steps, walker2d 15 M, halfcheetah 50 M, not yet run), 93–123 snapshots each
     screened with 32 rollouts, 2 candidates per level plus 4 near the behavior level (≤ 26 policies × 200 rollouts
     × 768 steps for the oracle), dataset 1M transitions (like D4RL medium).
@@ -121,6 +126,12 @@ def default_recipe(task: str, seed: int = 0) -> SuiteRecipe:
                         gae_lambda=0.95, reward_scale=0.1)
         return SuiteRecipe(task, seed, ppo, snapshot_every=2, screen_rollouts=64, candidates_per_target=3,
                            oracle_rollouts=500, dataset_transitions=100_000)
+    if task == "acrobot":
+        ppo = PPOConfig(total_steps=480 * 64 * 64, num_envs=64, unroll_length=64, num_epochs=10, num_minibatches=8,
+                        hidden=(64, 64), value_hidden=(64, 64), activation="tanh", learning_rate=1e-4, gamma=0.99,
+                        gae_lambda=0.95, reward_scale=0.1)
+        return SuiteRecipe(task, seed, ppo, snapshot_every=1, screen_rollouts=64, candidates_per_target=3,
+                           behavior_candidates=4, oracle_rollouts=500, dataset_transitions=100_000)
     if task not in _MJX_PPO:
         from stitch_jax.envs.registry import TASKS
 
