@@ -90,10 +90,12 @@ def test_pendulum_default_streams_time_limits():
     task = make_task("pendulum")
     policy = GaussianPolicy(3, 1, hidden=(8,))
     data = make_dataset(task, policy, policy.init(jax.random.PRNGKey(2)), 450, jax.random.PRNGKey(3))
-    # 450 // 200 = 2 streams of 225 steps: a full 200-step episode, then 25 steps cut at the stream end
-    episodes = check_structure(task, data, stream_len=225)
-    np.testing.assert_array_equal(episodes.lengths, [200, 25, 200, 25])
-    assert not data.terminals.any() and data.timeouts.sum() == 4
+    # ceil(450 / 200) = 3 streams of 150 steps, none longer than the 200-step limit: no short fragments
+    episodes = check_structure(task, data, stream_len=150)
+    np.testing.assert_array_equal(episodes.lengths, [150, 150, 150])
+    assert not data.terminals.any() and data.timeouts.sum() == 3
+    full = make_dataset(task, policy, policy.init(jax.random.PRNGKey(2)), 1000, jax.random.PRNGKey(3))
+    np.testing.assert_array_equal(full.episodes().lengths, [200] * 5)  # exact multiples: one episode per stream
     np.testing.assert_allclose(task.true_reward(data.observations, data.actions), data.rewards, rtol=1e-5,
                                atol=1e-5)
 

@@ -15,8 +15,9 @@ MAX_ENVS = 1024
 
 
 def default_n_envs(task: TaskSpec, n_transitions: int) -> int:
-    """Parallel streams used by default: one per `max_episode_steps` transitions, between 1 and MAX_ENVS."""
-    return int(min(MAX_ENVS, max(1, n_transitions // task.max_episode_steps)))
+    """Parallel streams used by default: ceil(n / `max_episode_steps`), between 1 and MAX_ENVS, so that no stream
+    runs longer than one episode's time limit (no 1-step fragments when n is not a multiple of it)."""
+    return int(min(MAX_ENVS, max(1, math.ceil(n_transitions / task.max_episode_steps))))
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))

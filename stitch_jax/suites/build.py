@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import pathlib
 import shutil
 import time
@@ -280,6 +281,7 @@ def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = Tru
               "train_wall_s": log.wall_s.tolist()}
     spec = policy_spec(policy)
     device = str(jax.devices()[0].device_kind)
+    device = f"{device} ({os.cpu_count()} cores)" if jax.default_backend() == "cpu" else device
     record = {**recipe.to_dict(), "policy": spec, "ladder": ladder, "timings_s": dict(work.timings),
               "streams": dict(STREAMS), "jax_version": jax.__version__, "backend": jax.default_backend(),
               "device": device}
