@@ -4,5 +4,10 @@ from stitch_jax._lazy import lazy_namespace
 
 __getattr__, __dir__ = lazy_namespace(__name__, {
     "StitchOPE": "stitch",
+    "Naive": "naive",
+    "PDIS": "importance", "WPDIS": "importance",
+    "FQE": "fqe",
+    "DR": "dr",
+    "DRE": "dre",
     "Estimator": "base", "BatchedEstimator": "base", "evaluate": "base",
 })

@@ -1,0 +1,97 @@
+"""Per-decision doubly robust estimation with the FQE critics (spec §6, "DR").
+
+For each complete logged episode i cut at H, with per-step ratios ρ_it = π(a_it|s_it)/β(a_it|s_it) (full
+densities, optionally log-clipped), cumulative weights w_it = Π_{k≤t} ρ_ik (w_{i,−1} = 1) and the
+horizon-indexed critic of `stitch_jax.estimators.fqe` (steps to go H − t at row t):
+
+    V̂ = (1/E) Σ_i Σ_{t<T_i} γᵗ [ w_it (r_it − Q_{H−t}(s_it, a_it)) + w_{i,t−1} V_{H−t}(s_it) ],
+    V_{H−t}(s) = mean over `n_action_samples` actions a ~ π(s) of Q_{H−t}(s, a).
+
+It is unbiased when either the weights or the critic are exact; with a finite horizon the time index makes the
+critic's control variate match each row's remaining horizon. After a true terminal nothing is added (the
+critic's target already stops there); timeouts are not terminals; incomplete episodes are dropped.
+
+Training and batching: the critics train inside `sample_values` exactly as in FQE (same keywords and defaults,
+see `critic_hyperparameters`), one pair per (trial, policy); the DR terms are computed for every episode once,
+then `resample` (default True) bootstrap-resamples the episodes per (trial, policy). Per-sample values: one per
+resampled episode `[E]`.
+Hyperparameters: the FQE critic keywords; `log_ratio_clip` (default None: unclipped, as the reference DR);
+`n_action_samples` (default 2); `resample`.
+Assumptions: the behavior policy is known (`behavior=(policy, params)`) or behavior-cloned (`bc_kwargs`); both
+policies have normalised densities.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from stitch_jax.estimators.base import BatchedEstimator, first_nonfinite
+from stitch_jax.estimators.fqe import CriticConfig, CriticData, critic_hyperparameters, critic_q, train_critics
+from stitch_jax.estimators.logged import (check_clip, check_inputs, discounts, log_ratios, logged_episodes,
+                                          resample_indices, resolve_behavior, resolve_horizon_gamma)
+from stitch_jax.keys import as_prng_key
+
+
+class DR(BatchedEstimator):
+    """Per-decision doubly robust estimator with horizon-indexed FQE critics (see the module doc)."""
+
+    name = "dr"
+    bad_what = "episode"
+
+    def __init__(self, data: CriticData, episodes, behavior_log_prob, target_policy, config: CriticConfig, *,
+                 gamma: float, log_ratio_clip=None, n_action_samples: int = 2, resample: bool = True):
+        self.data, self.episodes, self.behavior_log_prob = data, episodes, behavior_log_prob
+        self.target_policy, self.config, self.gamma = target_policy, config, float(gamma)
+        self.log_ratio_clip, self.resample = check_clip(log_ratio_clip), bool(resample)
+        if isinstance(n_action_samples, bool) or not isinstance(n_action_samples, (int, np.integer)) \
+                or n_action_samples < 1:
+            raise ValueError(f"n_action_samples must be a positive int, got {n_action_samples!r}")
+        self.n_action_samples = int(n_action_samples)
+
+    @classmethod
+    def fit(cls, transitions, target_policy, key, *, task=None, behavior=None, horizon=None, gamma=None,
+            progress: bool = True, log_ratio_clip=None, n_action_samples: int = 2, resample: bool = True,
+            bc_kwargs: dict | None = None, **critic_kwargs) -> "DR":
+        """Cut the complete episodes at H, evaluate the behavior log-density once (cloning it when `behavior` is
+        None, with `key`) and prepare the critic data; critics train in `estimate`."""
+        check_inputs(transitions, target_policy, task)
+        horizon, gamma = resolve_horizon_gamma(task, horizon, gamma)
+        if not getattr(target_policy, "has_density", True):
+            raise ValueError("DR needs a target policy with a normalised density (has_density)")
+        config = CriticConfig(horizon, **critic_hyperparameters(**critic_kwargs))
+        behavior_policy, behavior_params = resolve_behavior(transitions, behavior, as_prng_key(key),
+                                                            progress=progress, bc_kwargs=bc_kwargs)
+        episodes = logged_episodes(transitions, horizon)
+        behavior_log_prob = jnp.where(episodes.mask > 0, behavior_policy.log_prob(
+            behavior_params, episodes.observations, episodes.actions), 0.0)
+        return cls(CriticData.from_transitions(transitions), episodes, behavior_log_prob, target_policy, config,
+                   gamma=gamma, log_ratio_clip=log_ratio_clip, n_action_samples=n_action_samples, resample=resample)
+
+    def model_tree(self):
+        return self.data, self.episodes, self.behavior_log_prob
+
+    def dynamic_args(self):
+        return self.gamma
+
+    def sample_values(self, models, gamma, params, key):
+        data, episodes, behavior_log_prob = models
+        k_train, k_act, k_resample = jax.random.split(key, 3)
+        critic = train_critics(self.config, data, gamma, self.target_policy, params, k_train)
+        E, T = episodes.mask.shape
+        to_go = jnp.broadcast_to(self.config.horizon - jnp.arange(T), (E, T))
+        q_logged = critic_q(self.config, critic, data, gamma, episodes.observations, episodes.actions, to_go)
+
+        def v_sample(k):
+            actions = self.target_policy.sample(params, episodes.observations, k)
+            return critic_q(self.config, critic, data, gamma, episodes.observations, actions, to_go)
+
+        v = jax.vmap(v_sample)(jax.random.split(k_act, self.n_action_samples)).mean(0)
+        log_w = jnp.cumsum(log_ratios(self.target_policy, params, behavior_log_prob, episodes, self.log_ratio_clip),
+                           axis=1)
+        w = jnp.exp(log_w)
+        w_prev = jnp.exp(jnp.concatenate([jnp.zeros((E, 1)), log_w[:, :-1]], axis=1))
+        terms = (w * (episodes.rewards - q_logged) + w_prev * v) * episodes.mask * discounts(T, gamma)
+        values = jnp.sum(terms, axis=1)[resample_indices(k_resample, E, self.resample)]
+        return values, first_nonfinite(values)

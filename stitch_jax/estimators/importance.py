@@ -1,0 +1,100 @@
+"""Per-decision importance sampling, plain (PDIS) and weighted (WPDIS), on the logged episodes (spec §6, "IS").
+
+With per-step log-ratios ℓ_it = log π(a_it|s_it) − log β(a_it|s_it) (full densities of both policies, tanh
+Jacobians included; each optionally clipped to [lo, hi]) and cumulative weights w_it = exp(Σ_{k≤t} ℓ_ik):
+
+    PDIS:  V̂ = (1/E) Σ_i Σ_{t<T_i} γᵗ w_it r_it
+    WPDIS: V̂ = Σ_t γᵗ Σ_i w_it r_it / Σ_i w_it
+
+over the E complete episodes cut at H (T_i = min(L_i, H)). In WPDIS an episode that terminated before t stays
+in the denominator with its weight frozen at termination and reward 0 (the absorbing-state convention, which
+keeps WPDIS consistent when episodes terminate); the reference instead normalises over survivors only (spec §6),
+which conditions on survival. Without termination the two agree. Self-normalisation is done in log space
+(softmax of the cumulative log-weights), so large weights do not overflow.
+
+Hyperparameters: `log_ratio_clip` — PDIS default (−4, 2), WPDIS default (−6, 2) (the reference values); None
+gives the unbiased, unclipped estimators. `resample` (default True): each (trial, policy) bootstrap-resamples the
+E episodes with replacement from its key; False uses every episode once. Per-sample values: PDIS gives one per
+resampled episode `[E]`; WPDIS, being self-normalised, gives the single estimate `[1]`.
+Assumptions: the behavior policy is known (`behavior=(policy, params)`) or behavior-cloned from the data, and both
+policies have normalised densities; timeouts are not terminals; incomplete episodes are dropped.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from stitch_jax.estimators.base import BatchedEstimator, first_nonfinite
+from stitch_jax.estimators.logged import (check_clip, check_inputs, discounts, log_ratios, logged_episodes,
+                                          resample_indices, resolve_behavior, resolve_horizon_gamma)
+from stitch_jax.keys import as_prng_key
+
+
+class _ImportanceSampling(BatchedEstimator):
+    """Shared fit and weights of PDIS and WPDIS."""
+
+    default_clip = None
+    bad_what = "episode"
+
+    def __init__(self, episodes, behavior_log_prob, target_policy, *, horizon: int, gamma: float,
+                 log_ratio_clip=(), resample: bool = True):
+        self.episodes, self.behavior_log_prob, self.target_policy = episodes, behavior_log_prob, target_policy
+        self.horizon, self.gamma, self.resample = int(horizon), float(gamma), bool(resample)
+        self.log_ratio_clip = check_clip(self.default_clip if log_ratio_clip == () else log_ratio_clip)
+
+    @classmethod
+    def fit(cls, transitions, target_policy, key, *, task=None, behavior=None, horizon=None, gamma=None,
+            progress: bool = True, log_ratio_clip=(), resample: bool = True, bc_kwargs: dict | None = None):
+        """Cut the complete episodes at H and evaluate the behavior log-density on them once. `key` is used only
+        for behavior cloning (when `behavior` is None, with `bc_kwargs`); `log_ratio_clip=()` means the default."""
+        check_inputs(transitions, target_policy, task)
+        horizon, gamma = resolve_horizon_gamma(task, horizon, gamma)
+        if not getattr(target_policy, "has_density", True):
+            raise ValueError(f"{cls.__name__} needs a target policy with a normalised density (has_density)")
+        behavior_policy, behavior_params = resolve_behavior(transitions, behavior, as_prng_key(key), progress=progress,
+                                                            bc_kwargs=bc_kwargs)
+        episodes = logged_episodes(transitions, horizon)
+        behavior_log_prob = jnp.where(episodes.mask > 0, behavior_policy.log_prob(
+            behavior_params, episodes.observations, episodes.actions), 0.0)
+        return cls(episodes, behavior_log_prob, target_policy, horizon=horizon, gamma=gamma,
+                   log_ratio_clip=log_ratio_clip, resample=resample)
+
+    def model_tree(self):
+        return self.episodes, self.behavior_log_prob
+
+    def dynamic_args(self):
+        return self.gamma
+
+    def _resampled_log_weights(self, models, params, key):
+        """Cumulative log-weights `[E, T]` (frozen after an episode's last row), rewards and mask, resampled."""
+        episodes, behavior_log_prob = models
+        log_ratio = log_ratios(self.target_policy, params, behavior_log_prob, episodes, self.log_ratio_clip)
+        index = resample_indices(key, episodes.n_episodes, self.resample)
+        return jnp.cumsum(log_ratio, axis=1)[index], episodes.rewards[index], episodes.mask[index]
+
+
+class PDIS(_ImportanceSampling):
+    """Per-decision importance sampling (see the module doc). Default log-ratio clip (−4, 2)."""
+
+    name = "pdis"
+    default_clip = (-4.0, 2.0)
+
+    def sample_values(self, models, gamma, params, key):
+        log_w, rewards, mask = self._resampled_log_weights(models, params, key)
+        values = jnp.sum(jnp.exp(log_w) * rewards * mask * discounts(mask.shape[1], gamma), axis=1)
+        return values, first_nonfinite(values)
+
+
+class WPDIS(_ImportanceSampling):
+    """Weighted (self-normalised) per-decision importance sampling (see the module doc). Default clip (−6, 2)."""
+
+    name = "wpdis"
+    default_clip = (-6.0, 2.0)
+
+    def sample_values(self, models, gamma, params, key):
+        log_w, rewards, mask = self._resampled_log_weights(models, params, key)
+        normalised = jax.nn.softmax(log_w, axis=0)
+        value = jnp.sum(discounts(mask.shape[1], gamma) * jnp.sum(normalised * rewards * mask, axis=0))
+        values = value[None]
+        return values, first_nonfinite(values)

@@ -1,0 +1,144 @@
+"""What the baseline estimators share: the evaluation horizon and discount, the behavior policy, and the logged
+episodes cut at the horizon.
+
+Conventions (every baseline follows them, matching the oracle `rollout_returns`):
+- H and γ default to `task.horizon` / `task.gamma`; without a task both must be given (ValueError otherwise).
+- Logged episodes are `transitions.episodes()` cut at H steps. An episode is *complete* when it reaches H steps
+  or ends in a true terminal; an episode cut short by a timeout before H steps (a time-limit truncation, e.g. the
+  cut-off last episode of each logging stream) is dropped by the episode-based estimators, since its missing tail
+  would bias their returns. Timeouts are never terminals.
+- The behavior policy is `(policy, params)` when known, else behavior-cloned from the data.
+"""
+
+from __future__ import annotations
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from stitch_jax.data.dataset import Transitions
+
+
+def resolve_horizon_gamma(task, horizon, gamma) -> tuple[int, float]:
+    """(H, γ) from the arguments, else from `task`; ValueError when neither gives one, or for bad values."""
+    if horizon is None:
+        if task is None:
+            raise ValueError("horizon is needed: pass horizon=... or a task (its horizon is used)")
+        horizon = task.horizon
+    if gamma is None:
+        if task is None:
+            raise ValueError("gamma is needed: pass gamma=... or a task (its gamma is used)")
+        gamma = task.gamma
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+        raise ValueError(f"horizon must be a positive int, got {horizon!r}")
+    if not 0.0 < float(gamma) <= 1.0:
+        raise ValueError(f"gamma must lie in (0, 1], got {gamma!r}")
+    return int(horizon), float(gamma)
+
+
+def check_inputs(transitions, target_policy, task=None) -> None:
+    """TypeError unless `transitions` is a Transitions; ValueError when policy, task and data dims disagree."""
+    if not isinstance(transitions, Transitions):
+        raise TypeError(f"transitions must be a stitch_jax.data.Transitions, got {type(transitions).__name__}")
+    dims = (transitions.obs_dim, transitions.act_dim)
+    if (target_policy.obs_dim, target_policy.act_dim) != dims:
+        raise ValueError(f"target_policy has obs_dim/act_dim {(target_policy.obs_dim, target_policy.act_dim)}, "
+                         f"the transitions {dims}")
+    if task is not None and (task.obs_dim, task.act_dim) != dims:
+        raise ValueError(f"task {task.name!r} has obs_dim/act_dim {(task.obs_dim, task.act_dim)}, the transitions "
+                         f"{dims}")
+
+
+def resolve_behavior(transitions, behavior, key, *, progress: bool = True, bc_kwargs: dict | None = None):
+    """`behavior` = (policy, params) validated, or None: behavior cloning (`fit_behavior_cloning(**bc_kwargs)`)."""
+    if behavior is None:
+        from stitch_jax.policies.bc import fit_behavior_cloning
+
+        return fit_behavior_cloning(transitions, key, progress=progress, **(bc_kwargs or {}))
+    if not (isinstance(behavior, (tuple, list)) and len(behavior) == 2):
+        raise TypeError(f"behavior must be a (policy, params) pair or None, got {type(behavior).__name__}")
+    policy, params = behavior
+    if (policy.obs_dim, policy.act_dim) != (transitions.obs_dim, transitions.act_dim):
+        raise ValueError(f"behavior policy has obs_dim/act_dim {(policy.obs_dim, policy.act_dim)}, the transitions "
+                         f"{(transitions.obs_dim, transitions.act_dim)}")
+    if callable(getattr(policy, "validate_params", None)):
+        policy.validate_params(params)
+    if not getattr(policy, "has_density", True):
+        raise ValueError(f"behavior policy {type(policy).__name__} has no normalised density (has_density=False)")
+    return policy, jax.tree_util.tree_map(jnp.asarray, params)
+
+
+@flax.struct.dataclass
+class LoggedEpisodes:
+    """Complete logged episodes cut at the horizon: `observations [E, T, S]`, `actions [E, T, A]`, `rewards [E, T]`,
+    `mask [E, T]` (float32, 1 on real rows), with T = min(H, longest episode). Padding rows are zeros."""
+
+    observations: jax.Array
+    actions: jax.Array
+    rewards: jax.Array
+    mask: jax.Array
+
+    @property
+    def n_episodes(self) -> int:
+        return self.mask.shape[0]
+
+
+def logged_episodes(transitions: Transitions, horizon: int) -> LoggedEpisodes:
+    """The complete episodes of `transitions` cut at `horizon` steps (see the module doc); ValueError if none."""
+    episodes = transitions.episodes()
+    last = np.clip(episodes.lengths - 1, 0, None)
+    ended_terminal = episodes.terminals[np.arange(len(last)), last]
+    complete = (episodes.lengths >= horizon) | ended_terminal
+    if not complete.any():
+        raise ValueError(f"no complete episode: every one of the {len(complete)} logged episodes is cut by a timeout "
+                         f"before the horizon H={horizon} (longest {int(episodes.lengths.max())} steps); use a "
+                         f"shorter horizon or longer episodes")
+    T = int(min(horizon, episodes.lengths[complete].max()))
+
+    def take(x):
+        return jnp.asarray(x[complete, :T])
+
+    return LoggedEpisodes(take(episodes.observations), take(episodes.actions), take(episodes.rewards),
+                          take(episodes.mask.astype(np.float32)))
+
+
+def discounts(T: int, gamma) -> jax.Array:
+    """γ^t for t < T, `[T]` float32 (γ may be traced)."""
+    return jnp.asarray(gamma, jnp.float32) ** jnp.arange(T, dtype=jnp.float32)
+
+
+def resample_indices(key, n: int, resample: bool) -> jax.Array:
+    """`[n]` episode indices: n draws with replacement (bootstrap) when `resample`, else 0..n−1."""
+    if resample:
+        return jax.random.randint(key, (n,), 0, n)
+    return jnp.arange(n)
+
+
+def log_ratios(target_policy, target_params, behavior_log_prob, episodes: LoggedEpisodes, clip) -> jax.Array:
+    """Per-step log π(a_t|s_t) − log β(a_t|s_t) `[E, T]` (0 on padding), each clipped to `clip` = (lo, hi) or None.
+
+    `behavior_log_prob [E, T]` is precomputed at fit time (it does not depend on the target).
+    """
+    log_target = target_policy.log_prob(target_params, episodes.observations, episodes.actions)
+    log_ratio = log_target - behavior_log_prob
+    if clip is not None:
+        log_ratio = jnp.clip(log_ratio, clip[0], clip[1])
+    return jnp.where(episodes.mask > 0, log_ratio, 0.0)
+
+
+def check_clip(clip):
+    """`clip` as None or a float pair (lo, hi) with lo < hi; ValueError otherwise."""
+    if clip is None:
+        return None
+    if not (isinstance(clip, (tuple, list)) and len(clip) == 2) or not float(clip[0]) < float(clip[1]):
+        raise ValueError(f"log_ratio_clip must be None or a pair (lo, hi) with lo < hi, got {clip!r}")
+    return float(clip[0]), float(clip[1])
+
+
+def initial_state_sampler(task, transitions):
+    """(pool, sample(pool, key, n) -> [n, S]): the task's reset distribution, else the dataset's episode starts."""
+    if task is not None:
+        return (), lambda pool, key, n: jax.vmap(task.reset)(jax.random.split(key, n)).obs
+    starts = jnp.asarray(transitions.observations[transitions.episode_starts()])
+    return starts, lambda pool, key, n: pool[jax.random.randint(key, (n,), 0, pool.shape[0])]

@@ -1,0 +1,99 @@
+"""Naive, PDIS and WPDIS on the probe task, against its exact V^π; episode handling and bad inputs."""
+
+import jax
+import numpy as np
+import pytest
+
+from stitch_jax.envs import make_dataset, probe
+from stitch_jax.estimators.importance import PDIS, WPDIS
+from stitch_jax.estimators.logged import logged_episodes
+from stitch_jax.estimators.naive import Naive
+
+TASK, POLICY = probe.make_probe(), probe.PROBE_POLICY
+# targets near the behavior (gain (-0.3, -0.4), σ 0.6) with σ <= 0.6, so importance weights have finite variance
+TARGETS = probe.linear_gaussian_params([[-0.3, -0.4], [-0.5, -0.6], [-0.1, -0.3]], [0.0, 0.1, -0.1],
+                                       np.log([0.6, 0.5, 0.45]))
+
+
+@pytest.fixture(scope="module")
+def logged():
+    data, behavior = probe.probe_dataset(40_000, jax.random.PRNGKey(0))  # 2000 episodes of 20 steps
+    return data, (POLICY, behavior)
+
+
+def test_pdis_is_unbiased_on_a_short_horizon(logged):
+    """Unclipped PDIS over all episodes (no resampling) at H = 3: within 4 standard errors of the exact V^π,
+    while Naive, which ignores the target, misses some target by more than that."""
+    data, behavior = logged
+    exact = probe.probe_value(TARGETS, horizon=3)
+    pdis = PDIS.fit(data, POLICY, jax.random.PRNGKey(1), task=TASK, behavior=behavior, horizon=3,
+                    log_ratio_clip=None, resample=False)
+    per_episode = pdis.estimate_samples(TARGETS, jax.random.PRNGKey(2))[0]          # [P, E]
+    se = per_episode.std(axis=1) / np.sqrt(per_episode.shape[1])
+    assert per_episode.shape == (3, 2000)
+    assert np.all(np.abs(per_episode.mean(axis=1) - exact) < 4 * se), (per_episode.mean(axis=1), exact, se)
+    naive = Naive.fit(data, POLICY, jax.random.PRNGKey(1), task=TASK, horizon=3, resample=False)
+    naive_value = naive.estimate(TARGETS, jax.random.PRNGKey(2))[0]
+    assert np.allclose(naive_value, naive_value[0])  # the same for every target
+    assert np.max(np.abs(naive_value - exact) / se) > 4
+
+
+def test_full_horizon_estimates_land_near_the_exact_values(logged):
+    """H = 20 with 2000 episodes. Unclipped PDIS: within 4 standard errors (its per-episode spread). WPDIS: within
+    4 bootstrap standard errors (spread over 8 resampled trials) plus 0.05 for its O(1/E) self-normalisation bias."""
+    data, behavior = logged
+    exact = probe.probe_value(TARGETS)
+    pdis = PDIS.fit(data, POLICY, jax.random.PRNGKey(1), task=TASK, behavior=behavior, log_ratio_clip=None,
+                    resample=False)
+    per_episode = pdis.estimate_samples(TARGETS, jax.random.PRNGKey(2))[0]
+    se = per_episode.std(axis=1) / np.sqrt(per_episode.shape[1])
+    assert np.all(np.abs(per_episode.mean(axis=1) - exact) < 4 * se), (per_episode.mean(axis=1), exact, se)
+    wpdis = WPDIS.fit(data, POLICY, jax.random.PRNGKey(1), task=TASK, behavior=behavior, log_ratio_clip=None)
+    trials = wpdis.estimate(TARGETS, jax.random.PRNGKey(3), trials=8)              # [8, P]
+    boot_se = trials.std(axis=0)
+    assert np.all(boot_se > 0)  # resampling makes the trials differ
+    assert np.all(np.abs(trials.mean(axis=0) - exact) < 4 * boot_se + 0.05), (trials.mean(axis=0), exact, boot_se)
+    assert wpdis.log_ratio_clip is None and PDIS.fit(data, POLICY, jax.random.PRNGKey(1), task=TASK,
+                                                     behavior=behavior).log_ratio_clip == (-4.0, 2.0)
+
+
+def test_tight_clipping_pulls_pdis_towards_the_behavior_value(logged):
+    """With log-ratios clipped to ±1e-3 the weights are ≈ 1, so PDIS ≈ Naive (the behavior's own value)."""
+    data, behavior = logged
+    key = jax.random.PRNGKey(4)
+    clipped = PDIS.fit(data, POLICY, key, task=TASK, behavior=behavior, log_ratio_clip=(-1e-3, 1e-3),
+                       resample=False).estimate(TARGETS, key)[0]
+    naive = Naive.fit(data, POLICY, key, task=TASK, resample=False).estimate(TARGETS, key)[0]
+    np.testing.assert_allclose(clipped, naive, rtol=0.03)
+
+
+def test_naive_is_the_mean_discounted_return_cut_at_the_horizon():
+    """420 rows = 20 streams of 21 steps: 20 full 20-step episodes and 20 one-step cut-offs (timeouts, dropped)."""
+    behavior = probe.linear_gaussian_params(probe.BEHAVIOR_GAIN, 0.0, probe.BEHAVIOR_LOG_STD)
+    data = make_dataset(TASK, POLICY, behavior, 420, jax.random.PRNGKey(5), n_envs=20)
+    episodes = data.episodes()
+    assert sorted(set(episodes.lengths.tolist())) == [1, 20]
+    full = episodes.lengths == 20
+    gamma, H = 0.9, 7
+    want = np.mean((episodes.rewards[full, :H] * gamma ** np.arange(H)).sum(axis=1))
+    naive = Naive.fit(data, POLICY, jax.random.PRNGKey(0), horizon=H, gamma=gamma, resample=False)
+    np.testing.assert_allclose(naive.estimate(TARGETS, jax.random.PRNGKey(0)), want, rtol=1e-5)
+    assert logged_episodes(data, H).n_episodes == 20 and logged_episodes(data, 1).n_episodes == 40
+    trials = Naive.fit(data, POLICY, jax.random.PRNGKey(0), task=TASK).estimate(TARGETS, jax.random.PRNGKey(1),
+                                                                                   trials=2)
+    assert trials.shape == (2, 3) and not np.allclose(trials[0], trials[1])
+
+
+def test_bad_inputs_raise(logged):
+    data, behavior = logged
+    with pytest.raises(ValueError, match="horizon is needed"):
+        Naive.fit(data, POLICY, jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="obs_dim/act_dim"):
+        PDIS.fit(data, probe.GaussianPolicy(3, 1), jax.random.PRNGKey(0), task=TASK, behavior=behavior)
+    with pytest.raises(ValueError, match="log_ratio_clip"):
+        WPDIS.fit(data, POLICY, jax.random.PRNGKey(0), task=TASK, behavior=behavior, log_ratio_clip=(2.0, -6.0))
+    with pytest.raises(TypeError, match="behavior"):
+        PDIS.fit(data, POLICY, jax.random.PRNGKey(0), task=TASK, behavior=POLICY)
+    cut, _ = probe.probe_dataset(30, jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="no complete episode"):
+        Naive.fit(cut, POLICY, jax.random.PRNGKey(0), horizon=30, gamma=0.9)
