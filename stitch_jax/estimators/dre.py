@@ -11,10 +11,11 @@ flow equations, written with kernel mean embeddings (a' ~ π(s'), d the true ter
     d_{t+1}^π = P^π d_t^π               ⇔  E_D[w_{t+1}(x) k(x, ·)] = E_D[w_t(x) (1 − d) k(x', ·)]
 
 and the loss is the squared MMD of each equation (unbiased U-statistic quadratic forms of kernel matrices on a
-minibatch, i = j pairs dropped), averaged over the H equations with `n_times` random t per step. Weights are not self-normalised: the initial-state equation pins
-their scale, and each flow term is divided by (E_D[w_t])² so that it is invariant to a common rescaling of
-(w_t, w_{t+1}); without that the H − 1 flow residuals, quadratic in the scale, shrink every weight towards 0.
-Survival mass (termination) is kept, as (1 − d) enters the flow. The value is then the oracle's H-step quantity
+minibatch, i = j pairs dropped), averaged over the H equations with `n_times` random t per step. Weights are
+not self-normalised: the initial-state equation pins their scale, and each flow term is divided by (E_D[w_t])²
+so that it is invariant to a common rescaling of (w_t, w_{t+1}); without that the H − 1 flow residuals,
+quadratic in the scale, shrink every weight towards 0. Survival mass (termination) is kept, as (1 − d) enters
+the flow. The value is then the oracle's H-step quantity
 
     V̂ = Σ_{t<H} γᵗ E_D[w_t(x) r] = Γ_H · E_{t ~ γᵗ/Γ_H, x ~ D}[w_t(x) r],   Γ_H = Σ_{t<H} γᵗ,
 

@@ -24,7 +24,8 @@ so all target policies train together in one vmapped, jitted program; trials dif
 Hyperparameters (fit keywords): hidden (64, 64), activation "relu", steps 2000, batch_size 128,
 learning_rate 3e-3 (Adam, cosine-decayed to 0 over the steps, global-norm clip 10), polyak 0.05 (target ←
 (1 − polyak) target + polyak online, every step), twin "mean", n_init 256 initial states (the task's reset
-distribution when a task is given, else the dataset's episode starts). Per-sample values: Q_H(s₀, a₀) for each initial state `[n_init]`.
+distribution when a task is given, else the dataset's episode starts). Per-sample values: Q_H(s₀, a₀) for each
+initial state `[n_init]`.
 Assumptions: target actions are sampled from π (no density needed); the reward and termination are those logged.
 """
 
