@@ -26,7 +26,7 @@ the unsquared distance; the reference uses raw inputs with a per-env scale); ban
 distance of 1024 logged rows unless given.
 
 Hyperparameters (fit keywords): hidden (32, 32) leaky-ReLU, steps 3000, batch_size 128 (transitions and initial
-states per step), n_times 4, learning_rate 3e-3 (Adam, cosine-decayed), bandwidth None (median heuristic),
+states per step), n_times 2, learning_rate 3e-3 (Adam, cosine-decayed), bandwidth None (median heuristic),
 n_value 4096. Training runs inside `sample_values` (one `lax.scan`), one weight net per (trial, policy).
 Assumptions: target actions are sampled from π (no densities needed; no behavior policy needed); initial states
 come from the task's reset distribution when a task is given, else the dataset's episode starts; the pooled logged
@@ -76,7 +76,7 @@ class DRE(BatchedEstimator):
     bad_what = "sample"
 
     def __init__(self, data: dict, target_policy, *, horizon: int, gamma: float, init_pool, init_sampler,
-                 hidden=(32, 32), steps: int = 3000, batch_size: int = 128, n_times: int = 4,
+                 hidden=(32, 32), steps: int = 3000, batch_size: int = 128, n_times: int = 2,
                  learning_rate: float = 3e-3, n_value: int = 4096):
         self.data, self.target_policy, self.horizon, self.gamma = data, target_policy, int(horizon), float(gamma)
         self.init_pool, self.init_sampler = init_pool, init_sampler
@@ -136,12 +136,12 @@ class DRE(BatchedEstimator):
             off = 1.0 - jnp.eye(B)  # U-statistics: drop the i = j pairs (not independent draws)
             k_xx, k_nn = laplace_kernel(x, x, bw) * off, laplace_kernel(x_next, x_next, bw) * off
             k_nx = laplace_kernel(x_next, x, bw) * off
-            w_now = self._weights(net, x, t) * alive[None] / B               # α_t: flow out of t   [n_t, B]
-            w_next = self._weights(net, x, t + 1.0) / B                      # β_{t+1}              [n_t, B]
-            mass = jnp.sum(self._weights(net, x, t), axis=1) / B              # E_D[w_t]             [n_t]
+            w_t = self._weights(net, x, jnp.concatenate([jnp.zeros((1,)), t, t + 1.0])) / B
+            w0, w_now, w_next = w_t[0], w_t[1:1 + t.shape[0]], w_t[1 + t.shape[0]:]  # w_0, w_t, w_{t+1} [·, B]
+            mass = jnp.sum(w_now, axis=1)                                      # E_D[w_t]             [n_t]
+            w_now = w_now * alive[None]                                        # α_t: flow out of t   [n_t, B]
             flow = (jnp.einsum("ti,ij,tj->t", w_now, k_nn, w_now) - 2 * jnp.einsum("ti,ij,tj->t", w_now, k_nx, w_next)
                     + jnp.einsum("ti,ij,tj->t", w_next, k_xx, w_next)) * B / ((B - 1) * mass**2)
-            w0 = self._weights(net, x, jnp.zeros((1,)))[0] / B
             start = (jnp.sum(laplace_kernel(x0, x0, bw) * off) / (B * (B - 1))
                      - 2 * jnp.mean(laplace_kernel(x0, x, bw) @ w0) + w0 @ k_xx @ w0 * B / (B - 1))
             return (start + (H - 1) * jnp.mean(flow)) / H if H > 1 else start
