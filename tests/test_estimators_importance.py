@@ -67,6 +67,16 @@ def test_tight_clipping_pulls_pdis_towards_the_behavior_value(logged):
     np.testing.assert_allclose(clipped, naive, rtol=0.03)
 
 
+def test_behavior_cloning_stands_in_for_an_unknown_behavior(logged):
+    """behavior=None clones a linear Gaussian from the data; its PDIS lands within 5% of the known-behavior PDIS."""
+    data, behavior = logged
+    key = jax.random.PRNGKey(6)
+    known = PDIS.fit(data, POLICY, key, task=TASK, behavior=behavior, resample=False).estimate(TARGETS, key)[0]
+    cloned = PDIS.fit(data, POLICY, key, task=TASK, resample=False, progress=False,
+                      bc_kwargs={"hidden": (), "steps": 1500, "learning_rate": 1e-2}).estimate(TARGETS, key)[0]
+    np.testing.assert_allclose(cloned, known, rtol=0.05)
+
+
 def test_naive_is_the_mean_discounted_return_cut_at_the_horizon():
     """420 rows = 20 streams of 21 steps: 20 full 20-step episodes and 20 one-step cut-offs (timeouts, dropped)."""
     behavior = probe.linear_gaussian_params(probe.BEHAVIOR_GAIN, 0.0, probe.BEHAVIOR_LOG_STD)

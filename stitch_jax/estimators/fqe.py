@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -74,24 +75,22 @@ class CriticConfig:
             raise ValueError(f"twin must be one of {TWINS}, got {self.twin!r}")
 
 
-@jax.tree_util.register_pytree_node_class
+@flax.struct.dataclass
 class CriticData:
     """Logged transitions for critic training (float32): obs [N,S], act [N,A], rewards [N], next_obs [N,S],
     not_terminal [N]; the (s, a) `normalizer`; reward `scale` c, f-target bounds `low`, `high` and the mean
     reward in f units `mean_f` (scalars; the critics' output bias starts there)."""
 
-    def __init__(self, obs, act, rewards, next_obs, not_terminal, normalizer, scale, low, high, mean_f):
-        self.obs, self.act, self.rewards, self.next_obs = obs, act, rewards, next_obs
-        self.not_terminal, self.normalizer, self.scale, self.low, self.high = not_terminal, normalizer, scale, low, high
-        self.mean_f = mean_f
-
-    def tree_flatten(self):
-        return (self.obs, self.act, self.rewards, self.next_obs, self.not_terminal, self.normalizer, self.scale,
-                self.low, self.high, self.mean_f), None
-
-    @classmethod
-    def tree_unflatten(cls, aux, leaves):
-        return cls(*leaves)
+    obs: jax.Array
+    act: jax.Array
+    rewards: jax.Array
+    next_obs: jax.Array
+    not_terminal: jax.Array
+    normalizer: Normalizer
+    scale: jax.Array
+    low: jax.Array
+    high: jax.Array
+    mean_f: jax.Array
 
     @classmethod
     def from_transitions(cls, transitions) -> "CriticData":

@@ -12,8 +12,8 @@ keeps WPDIS consistent when episodes terminate); the reference instead normalise
 which conditions on survival. Without termination the two agree. Self-normalisation is done in log space
 (softmax of the cumulative log-weights), so large weights do not overflow.
 
-Hyperparameters: `log_ratio_clip` — PDIS default (−4, 2), WPDIS default (−6, 2) (the reference values); None
-gives the unbiased, unclipped estimators. `resample` (default True): each (trial, policy) bootstrap-resamples the
+Hyperparameters: `log_ratio_clip` — "reference" (default: PDIS (−4, 2), WPDIS (−6, 2), the reference values), a
+pair (lo, hi), or None for the unbiased, unclipped estimators. `resample` (default True): each (trial, policy) bootstrap-resamples the
 E episodes with replacement from its key; False uses every episode once. Per-sample values: PDIS gives one per
 resampled episode `[E]`; WPDIS, being self-normalised, gives the single estimate `[1]`.
 Assumptions: the behavior policy is known (`behavior=(policy, params)`) or behavior-cloned from the data, and both
@@ -34,20 +34,22 @@ from stitch_jax.keys import as_prng_key
 class _ImportanceSampling(BatchedEstimator):
     """Shared fit and weights of PDIS and WPDIS."""
 
-    default_clip = None
+    reference_clip = None
     bad_what = "episode"
 
     def __init__(self, episodes, behavior_log_prob, target_policy, *, horizon: int, gamma: float,
-                 log_ratio_clip=(), resample: bool = True):
+                 log_ratio_clip="reference", resample: bool = True):
         self.episodes, self.behavior_log_prob, self.target_policy = episodes, behavior_log_prob, target_policy
         self.horizon, self.gamma, self.resample = int(horizon), float(gamma), bool(resample)
-        self.log_ratio_clip = check_clip(self.default_clip if log_ratio_clip == () else log_ratio_clip)
+        reference = isinstance(log_ratio_clip, str) and log_ratio_clip == "reference"
+        self.log_ratio_clip = check_clip(self.reference_clip if reference else log_ratio_clip)
 
     @classmethod
     def fit(cls, transitions, target_policy, key, *, task=None, behavior=None, horizon=None, gamma=None,
-            progress: bool = True, log_ratio_clip=(), resample: bool = True, bc_kwargs: dict | None = None):
+            progress: bool = True, log_ratio_clip="reference", resample: bool = True,
+            bc_kwargs: dict | None = None):
         """Cut the complete episodes at H and evaluate the behavior log-density on them once. `key` is used only
-        for behavior cloning (when `behavior` is None, with `bc_kwargs`); `log_ratio_clip=()` means the default."""
+        for behavior cloning (when `behavior` is None, with `bc_kwargs`)."""
         check_inputs(transitions, target_policy, task)
         horizon, gamma = resolve_horizon_gamma(task, horizon, gamma)
         if not getattr(target_policy, "has_density", True):
@@ -75,10 +77,10 @@ class _ImportanceSampling(BatchedEstimator):
 
 
 class PDIS(_ImportanceSampling):
-    """Per-decision importance sampling (see the module doc). Default log-ratio clip (−4, 2)."""
+    """Per-decision importance sampling (see the module doc). Reference log-ratio clip (−4, 2)."""
 
     name = "pdis"
-    default_clip = (-4.0, 2.0)
+    reference_clip = (-4.0, 2.0)
 
     def sample_values(self, models, gamma, params, key):
         log_w, rewards, mask = self._resampled_log_weights(models, params, key)
@@ -87,10 +89,10 @@ class PDIS(_ImportanceSampling):
 
 
 class WPDIS(_ImportanceSampling):
-    """Weighted (self-normalised) per-decision importance sampling (see the module doc). Default clip (−6, 2)."""
+    """Weighted (self-normalised) per-decision importance sampling (see the module doc). Reference clip (−6, 2)."""
 
     name = "wpdis"
-    default_clip = (-6.0, 2.0)
+    reference_clip = (-6.0, 2.0)
 
     def sample_values(self, models, gamma, params, key):
         log_w, rewards, mask = self._resampled_log_weights(models, params, key)

@@ -132,7 +132,7 @@ def check_clip(clip):
     if clip is None:
         return None
     if not (isinstance(clip, (tuple, list)) and len(clip) == 2) or not float(clip[0]) < float(clip[1]):
-        raise ValueError(f"log_ratio_clip must be None or a pair (lo, hi) with lo < hi, got {clip!r}")
+        raise ValueError(f"log_ratio_clip must be None, \"reference\" or a pair (lo, hi) with lo < hi, got {clip!r}")
     return float(clip[0]), float(clip[1])
 
 
