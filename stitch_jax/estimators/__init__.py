@@ -4,5 +4,8 @@ from stitch_jax._lazy import lazy_namespace
 
 __getattr__, __dir__ = lazy_namespace(__name__, {
     "StitchOPE": "stitch",
+    "MBR": "model_based",
+    "PGD": "pgd",
+    "DWM": "dwm",
     "Estimator": "base", "BatchedEstimator": "base", "evaluate": "base",
 })

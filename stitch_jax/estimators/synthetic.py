@@ -1,0 +1,120 @@
+"""Shared pieces of the estimators that score synthetic rollouts of a learned model (MBR, PGD, DWM).
+
+- `horizon_and_gamma`: H and γ from the arguments, else from the task (the oracle's), else a ValueError;
+- `fit_reward`: the reward that scores generated rows — a fitted `RewardModel` (default), the task's exact
+  `true_reward` (`reward="true"`), or a given reward object / function;
+- `load_or_train_diffusion`: a trained denoiser from a TrainedDiffusion, a run directory or a DiffusionConfig;
+- `initial_state_pool` / `draw_initial_states`: initial states from `task.reset` when a task is given (the
+  oracle's distribution), else uniformly from the dataset's episode-start observations;
+- `alive_from_healthy`: the alive mask shared with `rollout_returns` and `stitch` — alive[t] iff s_0 .. s_t are
+  all healthy, so with `stitch_jax.diffusion.stitch.discounted_returns` the return counts the transition into
+  termination and nothing after it.
+"""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from stitch_jax.data.dataset import Transitions
+
+
+def check_fit_inputs(transitions, target_policy, task, who: str) -> None:
+    """TypeError / ValueError when `transitions`, the policy's or the task's dims do not fit together."""
+    if not isinstance(transitions, Transitions):
+        raise TypeError(f"{who}.fit needs a Transitions, got {type(transitions).__name__}")
+    dims = (transitions.obs_dim, transitions.act_dim)
+    if (target_policy.obs_dim, target_policy.act_dim) != dims:
+        raise ValueError(f"{who}: target_policy has obs_dim/act_dim {(target_policy.obs_dim, target_policy.act_dim)}, "
+                         f"the transitions {dims}")
+    if task is not None and (task.obs_dim, task.act_dim) != dims:
+        raise ValueError(f"{who}: task {task.name!r} has obs_dim/act_dim {(task.obs_dim, task.act_dim)}, the "
+                         f"transitions {dims}")
+
+
+def horizon_and_gamma(task, horizon, gamma, who: str) -> tuple[int, float]:
+    """(H, γ): the given values, else the task's; ValueError if neither is there or they are out of range."""
+    if horizon is None:
+        if task is None:
+            raise ValueError(f"{who} needs a horizon: pass horizon=... or a task")
+        horizon = task.horizon
+    if gamma is None:
+        if task is None:
+            raise ValueError(f"{who} needs a discount: pass gamma=... or a task")
+        gamma = task.gamma
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+        raise ValueError(f"{who}: horizon must be a positive int, got {horizon!r}")
+    if not 0.0 < float(gamma) <= 1.0:
+        raise ValueError(f"{who}: gamma must lie in (0, 1], got {gamma!r}")
+    return int(horizon), float(gamma)
+
+
+FAST_REWARD = dict(n_members=2, max_epochs=6, steps_per_epoch=250, patience=2)
+"""Default `RewardModel.fit` settings of these estimators (≈ 1500 Adam steps per member; the RewardModel defaults
+train up to 200 epochs): enough for the smooth rewards of the demo and probe tasks, and fast on a CPU."""
+
+
+def fit_reward(reward, transitions, task, key, *, progress: bool, reward_kwargs: dict | None):
+    """The reward object (`predict(obs [..., S], act [..., A]) -> [...]`) for `reward` = None / "true" / given.
+
+    None fits a `RewardModel` with `FAST_REWARD` updated by `reward_kwargs`.
+    """
+    from stitch_jax.reward import RewardModel, TrueReward
+
+    if reward is None:
+        return RewardModel.fit(transitions, key, progress=progress, **{**FAST_REWARD, **(reward_kwargs or {})})
+    if isinstance(reward, str):
+        if reward != "true" or task is None or task.true_reward is None:
+            raise ValueError(f"reward={reward!r}: only 'true' is known, and it needs a task with a true_reward")
+        return TrueReward(task.true_reward)
+    if callable(getattr(reward, "predict", None)):
+        return reward
+    if callable(reward):
+        return TrueReward(reward)
+    raise TypeError(f"reward must be None, 'true', an object with predict(obs, act) or a function fn(obs, act); got "
+                    f"{type(reward).__name__}")
+
+
+def load_or_train_diffusion(diffusion, transitions, key, *, progress: bool, who: str):
+    """A TrainedDiffusion from a TrainedDiffusion, a run directory or a DiffusionConfig (trained here)."""
+    from stitch_jax.diffusion.config import DiffusionConfig
+    from stitch_jax.diffusion.train import load_trained_diffusion, train_diffusion
+
+    if isinstance(diffusion, (str, os.PathLike)):
+        diffusion = load_trained_diffusion(diffusion)
+    elif isinstance(diffusion, DiffusionConfig):
+        diffusion = train_diffusion(diffusion, transitions, key, progress=progress)
+    if not all(hasattr(diffusion, name) for name in ("obs_dim", "act_dim", "config", "params")):
+        raise TypeError(f"{who}: diffusion must be a TrainedDiffusion, a run directory or a DiffusionConfig; got "
+                        f"{type(diffusion).__name__}")
+    if (diffusion.obs_dim, diffusion.act_dim) != (transitions.obs_dim, transitions.act_dim):
+        raise ValueError(f"{who}: diffusion model dims {(diffusion.obs_dim, diffusion.act_dim)} do not match the "
+                         f"transitions {(transitions.obs_dim, transitions.act_dim)}")
+    return diffusion
+
+
+def initial_state_pool(transitions, task):
+    """None when the task's reset is used, else the dataset's episode-start observations `[E, S]` (float32)."""
+    if task is not None:
+        return None
+    return jnp.asarray(transitions.observations[transitions.episode_starts()], jnp.float32)
+
+
+def draw_initial_states(task, pool, key, n: int):
+    """`[n, S]` raw initial states: `task.reset` observations, or uniform draws from `pool [E, S]`."""
+    if task is not None:
+        return jax.vmap(task.reset)(jax.random.split(key, n)).obs
+    return pool[jax.random.randint(key, (n,), 0, pool.shape[0])]
+
+
+def alive_from_healthy(healthy):
+    """`healthy [..., T]` bool per row -> alive `[..., T]`: True iff rows 0 .. t are all healthy."""
+    return jnp.cumprod(healthy.astype(jnp.int32), axis=-1).astype(bool)
+
+
+def first_bad_step(values_per_step, counted):
+    """First step t at which any counted entry of `values_per_step [N, T, ...]` is non-finite, else -1 (int32 [])."""
+    finite = jnp.isfinite(values_per_step).reshape(values_per_step.shape[:2] + (-1,)).all(-1)
+    bad = (counted & ~finite).any(axis=0)
+    return jnp.where(bad.any(), jnp.argmax(bad), -1).astype(jnp.int32)
