@@ -175,8 +175,8 @@ class MBR(BatchedEstimator):
         check_fit_inputs(transitions, target_policy, task, "MBR")
         horizon, gamma = horizon_and_gamma(task, horizon, gamma, "MBR")
         k_dyn, k_reward = jax.random.split(as_prng_key(key))
-        dynamics = DeltaEnsemble.fit(transitions, k_dyn, progress=progress, **(dynamics_kwargs or {}))
         reward = fit_reward(reward, transitions, task, k_reward, progress=progress, reward_kwargs=reward_kwargs)
+        dynamics = DeltaEnsemble.fit(transitions, k_dyn, progress=progress, **(dynamics_kwargs or {}))
         return cls(dynamics, reward, target_policy, horizon=horizon, gamma=gamma, n_samples=n_samples, task=task,
                    init_states=initial_state_pool(transitions, task), is_terminal=is_terminal)
 

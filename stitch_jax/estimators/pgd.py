@@ -105,8 +105,8 @@ class PGD(BatchedEstimator):
         check_fit_inputs(transitions, target_policy, task, "PGD")
         horizon, gamma = horizon_and_gamma(task, horizon, gamma, "PGD")
         k_diff, k_reward = jax.random.split(as_prng_key(key))
-        diffusion = load_or_train_diffusion(diffusion, transitions, k_diff, progress=progress, who="PGD")
         reward = fit_reward(reward, transitions, task, k_reward, progress=progress, reward_kwargs=reward_kwargs)
+        diffusion = load_or_train_diffusion(diffusion, transitions, k_diff, progress=progress, who="PGD")
         return cls(diffusion, reward, target_policy, horizon=horizon, gamma=gamma, task=task,
                    init_states=initial_state_pool(transitions, task), **kwargs)
 
