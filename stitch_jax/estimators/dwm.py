@@ -16,9 +16,10 @@ unnormalised, which moves each action exactly onto the policy's.)
 
 Horizon. Windows are chained on the last state like STITCH (`stitch_jax.diffusion.stitch`): ceil(H / (T − 1))
 chunks, each contributing its first T − 1 rows, its row T − 1 state conditioning the next chunk (fresh noise and
-a fresh action key per chunk). Alive mask and value as in STITCH: alive[t] iff s_0 .. s_t are healthy, and the
+a fresh action key per chunk). Alive mask and value as in STITCH: alive[t] iff s_1 .. s_t are healthy, and the
 value is the mean of Σ_{t<H} γᵗ r̂(s_t, a_t) over alive rows with r̂ a fitted `RewardModel` (default) or the task's
-exact reward (`reward="true"`). A terminated rollout restarts later chunks from its initial state (values stay
+exact reward (`reward="true"`). As in `rollout_returns`, the initial state itself is never checked (reset
+states are healthy); row 0 of every later chunk (the previous chunk's last state) is. A terminated rollout restarts later chunks from its initial state (values stay
 finite; those rows are not counted).
 """
 
@@ -51,7 +52,7 @@ REPLACE_ACTIONS = GuidanceConfig(action_scale=1.0, ratio=0.0, use_neg_grad=False
 class DWM(BatchedEstimator):
     """Diffusion world model with target-policy actions (see the module doc). Build with `DWM.fit`, or directly:
 
-    diffusion: TrainedDiffusion (window T >= 2); reward: object with `predict(obs, act)`; target_policy: the
+    diffusion: TrainedDiffusion (window T >= 2, as every DiffusionConfig); reward: object with `predict(obs, act)`; target_policy: the
     static policy object (needs `sample(params, obs, key)`); horizon H and gamma; n_samples rollouts per policy
     and trial; task (reset distribution, termination) or init_states `[M, S]`; is_terminal overrides the task's
     predicate; unroll of the denoising scan.
@@ -62,9 +63,6 @@ class DWM(BatchedEstimator):
 
     def __init__(self, diffusion, reward, target_policy, *, horizon: int, gamma: float, n_samples: int = 32,
                  task=None, init_states=None, is_terminal: Callable | None = None, unroll: int = 1):
-        if diffusion.config.horizon < 2:
-            raise ValueError(f"DWM chains windows on their last state: the window horizon must be >= 2, got "
-                             f"{diffusion.config.horizon}")
         if task is None and init_states is None:
             raise ValueError("DWM needs a task (reset distribution) or init_states [M, S]")
         if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
@@ -103,8 +101,9 @@ class DWM(BatchedEstimator):
         """Chained windows of one policy from raw `init_states [N, S]` -> (rows [N, H, S+A], alive [N, H])."""
         S, T = diffusion.obs_dim, diffusion.config.horizon
 
-        def chunk(carry, chunk_key):
+        def chunk(carry, inputs):
             cond, alive = carry
+            chunk_key, first = inputs
             k_noise, k_act = jax.random.split(chunk_key)
 
             def replace(obs, act):
@@ -113,13 +112,15 @@ class DWM(BatchedEstimator):
             window = sample_chunk(diffusion, cond, k_noise, replace, None, REPLACE_ACTIONS, unroll=self.unroll)
             rows = window[:, :T - 1]
             healthy = jnp.ones(rows.shape[:2], bool) if self.is_terminal is None else ~self.is_terminal(rows[..., :S])
+            healthy = healthy.at[:, 0].set(healthy[:, 0] | first)  # the initial state is not checked (as the oracle)
             alive_rows = alive[:, None] & alive_from_healthy(healthy)
             next_cond = jnp.where(alive_rows[:, -1:], window[:, T - 1, :S], init_states)
             return (next_cond, alive_rows[:, -1]), (rows, alive_rows)
 
         n = init_states.shape[0]
-        keys = jax.random.split(key, num_chunks(self.horizon, T))
-        _, (rows, alive) = jax.lax.scan(chunk, (init_states, jnp.ones((n,), bool)), keys)
+        n_chunks = num_chunks(self.horizon, T)
+        inputs = (jax.random.split(key, n_chunks), jnp.arange(n_chunks) == 0)
+        _, (rows, alive) = jax.lax.scan(chunk, (init_states, jnp.ones((n,), bool)), inputs)
         rows = jnp.swapaxes(rows, 0, 1).reshape(n, -1, rows.shape[-1])[:, :self.horizon]
         return rows, jnp.swapaxes(alive, 0, 1).reshape(n, -1)[:, :self.horizon]
 

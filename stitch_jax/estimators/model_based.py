@@ -11,7 +11,7 @@ Rollouts. For each target policy and trial: N initial states from `task.reset` (
 then for t < H, a_t ~ π(·|s_t) (stochastic, as the oracle), r_t = r̂(s_t, a_t), and s_{t+1} = s_t + Δ with Δ
 drawn from one member chosen uniformly at random per row and step (the PETS "TS-1" scheme, so the spread of
 the members and their noise both enter), clipped to the dataset's per-dimension observation range (as the
-reference does). The value is the mean over samples of Σ_{t<H} γᵗ r_t over alive steps (alive[t] iff s_0 .. s_t
+reference does). The value is the mean over samples of Σ_{t<H} γᵗ r_t over alive steps (alive[t] iff s_1 .. s_t
 are healthy: the transition into termination counts, nothing after it), the same quantity as `rollout_returns`.
 
 Differences from the reference MBR: state deltas and a probabilistic ensemble instead of one deterministic next-

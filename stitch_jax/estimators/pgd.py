@@ -14,8 +14,9 @@ was trained on, and everything after the first ~T rows is generated without ever
 trajectories that long — the long-horizon failure mode the paper contrasts with stitching. Set `config.horizon`
 = H to train on full-length windows instead (only possible when episodes are at least H long).
 
-Value. Mean over samples of Σ_{t<H} γᵗ r̂(s_t, a_t) over alive rows (alive[t] iff s_0 .. s_t are healthy under
-the task's termination predicate; the transition into termination counts), with r̂ a fitted `RewardModel`
+Value. Mean over samples of Σ_{t<H} γᵗ r̂(s_t, a_t) over alive rows (alive[t] iff s_1 .. s_t are healthy under
+the task's termination predicate — the initial state is not checked, as in `rollout_returns`; the transition
+into termination counts), with r̂ a fitted `RewardModel`
 (default) or the task's exact reward (`reward="true"`).
 
 Differences from PGD's code (spec §9.3): DDPM with the STITCH denoiser instead of EDM; rewards from a reward
@@ -130,6 +131,7 @@ class PGD(BatchedEstimator):
         rows = window[:, :self.horizon]
         states, actions = rows[..., :diffusion.obs_dim], rows[..., diffusion.obs_dim:]
         healthy = jnp.ones(rows.shape[:2], bool) if self.is_terminal is None else ~self.is_terminal(states)
+        healthy = healthy.at[:, 0].set(True)  # the initial state is not checked (as in rollout_returns)
         alive = alive_from_healthy(healthy)
         rewards = reward.predict(states, actions)
         checked = jnp.concatenate([rows, rewards[..., None]], axis=-1)

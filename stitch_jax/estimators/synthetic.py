@@ -6,9 +6,10 @@
 - `load_or_train_diffusion`: a trained denoiser from a TrainedDiffusion, a run directory or a DiffusionConfig;
 - `initial_state_pool` / `draw_initial_states`: initial states from `task.reset` when a task is given (the
   oracle's distribution), else uniformly from the dataset's episode-start observations;
-- `alive_from_healthy`: the alive mask shared with `rollout_returns` and `stitch` — alive[t] iff s_0 .. s_t are
-  all healthy, so with `stitch_jax.diffusion.stitch.discounted_returns` the return counts the transition into
-  termination and nothing after it.
+- `alive_from_healthy`: the alive mask of `rollout_returns` — alive[t] iff s_1 .. s_t are all healthy (the
+  initial state is never checked; callers mark row 0 healthy), so with
+  `stitch_jax.diffusion.stitch.discounted_returns` the return counts the transition into termination and nothing
+  after it.
 """
 
 import os
