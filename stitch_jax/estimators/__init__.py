@@ -9,5 +9,8 @@ __getattr__, __dir__ = lazy_namespace(__name__, {
     "FQE": "fqe",
     "DR": "dr",
     "DRE": "dre",
+    "MBR": "model_based",
+    "PGD": "pgd",
+    "DWM": "dwm",
     "Estimator": "base", "BatchedEstimator": "base", "evaluate": "base",
 })
