@@ -8,7 +8,7 @@ RUN_DIR ?= runs/$(basename $(notdir $(CONFIG)))
 TASK ?= pendulum
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install test demo train suite toy-figures benchmark clean
+.PHONY: help install test demo eval train suite toy-figures benchmark clean
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
@@ -24,8 +24,12 @@ $(STAMP): pyproject.toml
 test: install  ## run the CPU test suite
 	JAX_PLATFORMS=cpu $(PY) -m pytest -q -n 2
 
-demo: install  ## end-to-end STITCH-OPE on the CPU demo task (pendulum suite), prints estimates vs oracle
+demo: install  ## STITCH-OPE and every baseline on the CPU pendulum suite: prints the table, figures in runs/demo
 	JAX_PLATFORMS=cpu $(PY) -m stitch_jax demo
+
+eval: install  ## evaluate estimators on a suite: make eval TASK=<name> [ESTIMATORS=a,b] [TRIALS=K] [RESUME=1] [SET="k=v ..."]
+	$(PY) -m stitch_jax evaluate --task $(TASK) $(if $(ESTIMATORS),--estimators $(ESTIMATORS)) \
+		$(if $(TRIALS),--trials $(TRIALS)) $(if $(RESUME),--resume) $(foreach kv,$(SET),--set $(kv))
 
 train: install  ## train a trajectory diffusion model: make train CONFIG=experiments/configs/<name>.json
 	$(PY) -m stitch_jax train --config $(CONFIG) --run-dir $(RUN_DIR)

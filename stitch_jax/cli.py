@@ -5,6 +5,7 @@ This is the only module that reads files named on a command line; each subcomman
 
 import argparse
 import dataclasses
+import json
 import pathlib
 import runpy
 import sys
@@ -83,10 +84,62 @@ def _suite(args) -> None:
     print(f"suite written to {suite.path} in {time.perf_counter() - t0:.1f} s")
 
 
-def _demo(args) -> None:
-    from stitch_jax.demo import main as demo_main
+def parse_assignment(text: str) -> tuple[str, str]:
+    """`--set KEY=VALUE` -> (dotted key, value text); the runner converts the value to the key's type."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"--set expects KEY=VALUE (e.g. fit.stitch.n_samples=16), got {text!r}")
+    return key.strip(), value
 
-    demo_main(args)
+
+def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
+    """`--task` (required), `--config`, `--estimators`, `--trials`, `--set`, `--out`, `--resume`, `--no-progress`."""
+    parser.add_argument("--task", required=True, help="suite to evaluate (pendulum, hopper, walker2d, halfcheetah)")
+    parser.add_argument("--config", help="eval config JSON (default experiments/configs/eval/<task>.json)")
+    parser.add_argument("--estimators", help="comma-separated estimator names (default: the config's list); "
+                                             "a named estimator that is not implemented is an error")
+    parser.add_argument("--trials", type=int, help="trials per estimator (default: the config's)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], type=parse_assignment,
+                        metavar="KEY=VALUE", help="override a config key, e.g. --set fit.stitch.n_samples=16 "
+                                                  "(repeatable; values are JSON or plain strings)")
+    parser.add_argument("--out", help="run directory (default runs/eval/<task>)")
+    parser.add_argument("--resume", action="store_true", help="keep estimators already finished in --out with the "
+                                                              "same settings; resume the denoiser's training")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def eval_config_from_args(args) -> dict:
+    """The eval config of `args.task` (or `--config`) with `--estimators`, `--trials` and `--set` applied."""
+    from stitch_jax import runner
+
+    path = args.config or f"experiments/configs/eval/{args.task}.json"
+    config = runner.load_config(runner._resolve_path(path))
+    if config["task"] != args.task:
+        raise SystemExit(f"{path} is the eval config of task {config['task']!r}, not --task {args.task!r}")
+    if args.estimators is not None:
+        names = [n.strip() for n in args.estimators.split(",") if n.strip()]
+        config = runner.apply_override(config, "estimators", json.dumps(names))
+    if args.trials is not None:
+        config = runner.apply_override(config, "trials", str(args.trials))
+    for key, text in args.overrides:
+        config = runner.apply_override(config, key, text)
+    return config
+
+
+def _evaluate(args) -> None:
+    from stitch_jax import runner
+
+    config = eval_config_from_args(args)
+    out = args.out or f"runs/eval/{args.task}"
+    state = runner.run_evaluation(config, out, resume=args.resume, strict=args.estimators is not None,
+                                  progress=not args.no_progress)
+    runner.print_summary(state, out)
+
+
+def _demo(args) -> None:
+    from stitch_jax.demo import run_demo
+
+    run_demo(args.out, overrides=args.overrides, resume=args.resume, progress=not args.no_progress)
 
 
 def _toy_figures(args) -> None:
@@ -110,10 +163,16 @@ def build_parser() -> argparse.ArgumentParser:
     add_suite_arguments(suite)
     suite.set_defaults(func=_suite)
 
-    demo = sub.add_parser("demo", help="end-to-end STITCH-OPE on the CPU demo task")
-    from stitch_jax.demo import add_demo_arguments
+    evaluate = sub.add_parser("evaluate", help="run estimators on a suite; results.json/.md and figures")
+    add_evaluate_arguments(evaluate)
+    evaluate.set_defaults(func=_evaluate)
 
-    add_demo_arguments(demo)
+    demo = sub.add_parser("demo", help="STITCH-OPE and every baseline on the CPU pendulum suite (runs/demo)")
+    demo.add_argument("--out", default="runs/demo", help="run directory (started afresh unless --resume)")
+    demo.add_argument("--set", dest="overrides", action="append", default=[], type=parse_assignment,
+                      metavar="KEY=VALUE", help="override a key of experiments/configs/eval/pendulum.json")
+    demo.add_argument("--resume", action="store_true", help="keep estimators finished in --out")
+    demo.add_argument("--no-progress", action="store_true")
     demo.set_defaults(func=_demo)
 
     toy = sub.add_parser("toy-figures", help="write the two toy PNGs under experiments/results/")

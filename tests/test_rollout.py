@@ -118,3 +118,39 @@ def test_hopper_matches_python_loop(hopper_case):
     assert ended.any()
     # the rewards after a fall (healthy bonus included) are really excluded
     assert np.all(np.abs(np.asarray(got)[ended] - unstopped[ended]) > 0.5)
+
+
+def falling_pendulum():
+    """Pendulum that terminates once cos(theta) < 0.5: a task with falls for the price of pendulum's compile."""
+    import dataclasses
+
+    base = make_task("pendulum")
+
+    def step(state, action):
+        nxt = base.step(state, action)
+        return nxt.replace(done=jnp.maximum(state.done, (nxt.obs[0] < 0.5).astype(jnp.float32)))
+
+    return dataclasses.replace(base, name="falling_pendulum", step=step, is_terminal=lambda o: o[..., 0] < 0.5)
+
+
+def test_trajectories_share_the_oracle_keys_and_termination():
+    """rollout_trajectories with the key of rollout_returns: its discounted, alive-masked rewards are the oracle's
+    returns, rows start at reset states, and a rollout is alive exactly up to the step into termination."""
+    task = falling_pendulum()
+    policy = GaussianPolicy(3, 1, hidden=(8,))
+    params = policy.init_stack(jax.random.PRNGKey(3), 2)
+    key, n, horizon = jax.random.PRNGKey(4), 8, 20
+    traj = rollout.rollout_trajectories(task, policy, params, key, n, horizon)
+    assert traj.states.shape == (2, n, horizon, 3) and traj.actions.shape == (2, n, horizon, 1)
+    assert traj.rewards.shape == traj.alive.shape == (2, n, horizon)
+    discounted = (task.gamma ** np.arange(horizon) * np.where(traj.alive, traj.rewards, 0.0)).sum(-1)
+    np.testing.assert_allclose(discounted, rollout_returns(task, policy, params, key, n, horizon), rtol=1e-5)
+    reset_keys, _ = rollout.rollout_keys(key, 2, n, horizon)
+    np.testing.assert_allclose(traj.states[1, 2, 0], task.reset(reset_keys[1, 2]).obs, rtol=1e-6)
+    alive, states = np.asarray(traj.alive), np.asarray(traj.states)
+    assert alive[..., 0].all() and (~alive).any(), "some rollouts must fall within the horizon"
+    fallen_next = np.concatenate([states[..., 1:, 0] < 0.5, np.zeros_like(alive[..., :1])], -1)
+    # alive at t+1 <=> alive at t and the state after step t is healthy
+    np.testing.assert_array_equal(alive[..., 1:], alive[..., :-1] & ~fallen_next[..., :-1])
+    with pytest.raises(ValueError, match="n_rollouts"):
+        rollout.rollout_trajectories(task, policy, params, key, 0, horizon)

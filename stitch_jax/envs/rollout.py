@@ -2,6 +2,7 @@
 
 import functools
 import operator
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -98,3 +99,52 @@ def rollout_returns(task: TaskSpec, policy, params, key, n_rollouts: int, horizo
     if hasattr(policy, "validate_params"):
         policy.validate_params(params, leading=(n_policies,))
     return _returns(task, policy, horizon, n_rollouts, params, key, jnp.float32(gamma))
+
+
+class Trajectories(NamedTuple):
+    """Real on-policy rollouts: states [P, n, H, S] (s_t, the state acted on at step t), actions [P, n, H, A],
+    rewards [P, n, H] (r_{t+1}), alive [P, n, H] bool (no termination before step t)."""
+
+    states: jax.Array
+    actions: jax.Array
+    rewards: jax.Array
+    alive: jax.Array
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _record(task, policy, horizon, n_rollouts, params, key):
+    """`rollout_trajectories` as one flat batch of P*n envs scanned over H steps (rows stacked [H, P*n, ...])."""
+    n_policies = jax.tree_util.tree_leaves(params)[0].shape[0]
+    n_envs = n_policies * n_rollouts
+    reset_keys, step_keys = rollout_keys(key, n_policies, n_rollouts, horizon)
+    states = jax.vmap(task.reset)(reset_keys.reshape((n_envs,) + reset_keys.shape[2:]))
+    sample = jax.vmap(jax.vmap(policy.sample, in_axes=(None, 0, 0)), in_axes=(0, 0, 0))
+
+    def body(carry, keys):
+        state, alive = carry
+        obs = state.obs.reshape(n_policies, n_rollouts, -1)
+        actions = sample(params, obs, keys).reshape(n_envs, -1)
+        nxt = jax.vmap(task.step)(state, actions)
+        row = (state.obs, actions, nxt.reward, alive)
+        return (nxt, alive & ~(jnp.asarray(nxt.done) > 0)), row
+
+    _, rows = jax.lax.scan(body, (states, jnp.ones((n_envs,), bool)), jnp.moveaxis(step_keys, 2, 0))
+    shape = (n_policies, n_rollouts, horizon)
+    return Trajectories(*(jnp.moveaxis(x, 0, 1).reshape(shape + x.shape[2:]) for x in rows))
+
+
+def rollout_trajectories(task: TaskSpec, policy, params, key, n_rollouts: int,
+                         horizon: int | None = None) -> Trajectories:
+    """States, actions, rewards and alive masks of P policies x n rollouts, with the keys of `rollout_returns`.
+
+    Same environments, actions and termination rule as the oracle: with the same key, n and H,
+    `sum_t gamma^t * rewards * alive` equals `rollout_returns(...)`. Stores `[P, n, H, ...]`: meant for a few
+    rollouts (figures, checks), not for the oracle itself.
+    """
+    check_policy(task, policy)
+    n_rollouts = positive_int(n_rollouts, "n_rollouts")
+    horizon = positive_int(task.horizon if horizon is None else horizon, "horizon")
+    n_policies = _leading_size(params)
+    if hasattr(policy, "validate_params"):
+        policy.validate_params(params, leading=(n_policies,))
+    return _record(task, policy, horizon, n_rollouts, params, key)

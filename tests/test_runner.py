@@ -1,0 +1,252 @@
+"""The evaluation runner on the committed pendulum suite: tables, resume, keys, figures, the CLI's --set.
+
+A tiny estimator defined here looks each target policy up among the suite's targets and returns a configured value
+for it (plus optional noise), so its metrics are known: the oracle values give Spearman 1 and Regret@1 0, the
+reversed oracle Spearman −1. STITCH-OPE runs with a 30-step denoiser, 4 rollouts of 8 rows.
+"""
+
+import json
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from stitch_jax import cli, runner
+from stitch_jax.estimators.base import BatchedEstimator, first_nonfinite
+from stitch_jax.suites.load import load_suite
+
+FIT_LOG = []
+QUIET = {"progress": False, "log": lambda *args: None}
+
+
+class Lookup(BatchedEstimator):
+    """Value of target p = values[p] + noise · N(0, 1) averaged over 4 draws; p found by nearest params."""
+
+    name = "lookup"
+
+    def __init__(self, target_policy, targets, values, noise):
+        self.target_policy, self.targets = target_policy, targets
+        self.values, self.noise = jnp.asarray(values, jnp.float32), float(noise)
+
+    @classmethod
+    def fit(cls, transitions, target_policy, key, *, task=None, behavior=None, horizon=None, gamma=None,
+            progress=True, values, noise=0.01, fail=False, targets=None):
+        FIT_LOG.append({"values": values[:2], "horizon": horizon, "gamma": gamma, "task": task.name,
+                        "behavior": behavior is not None, "n": len(transitions)})
+        if fail:
+            raise RuntimeError("lookup asked to fail")
+        return cls(target_policy, SUITE.target_params, values, noise)
+
+    def model_tree(self):
+        return (self.targets, self.values)
+
+    def dynamic_args(self):
+        return (self.noise,)
+
+    def sample_values(self, models, dynamic, params, key):
+        targets, values = models
+        (noise,) = dynamic
+        dist = sum(((t - p[None]) ** 2).reshape(t.shape[0], -1).sum(1)
+                   for t, p in zip(jax.tree_util.tree_leaves(targets), jax.tree_util.tree_leaves(params)))
+        v = values[jnp.argmin(dist)] + noise * jax.random.normal(key, (4,))
+        return v, first_nonfinite(v)
+
+
+SUITE = load_suite("pendulum")
+REGISTRY = {"good": Lookup, "reversed": Lookup, "failing": Lookup}
+ORACLE = SUITE.oracle_values.tolist()
+
+
+def base_config(estimators, **fit):
+    return {"task": "pendulum", "seed": 3, "trials": 2, "dataset_transitions": 1000, "estimators": estimators,
+            "fit": {"good": {"values": ORACLE}, "reversed": {"values": ORACLE[::-1]},
+                    "failing": {"values": ORACLE, "fail": True}, **fit}}
+
+
+@pytest.fixture(scope="module")
+def denoiser_config(tmp_path_factory):
+    path = tmp_path_factory.mktemp("configs") / "tiny_denoiser.json"
+    path.write_text(json.dumps({"task": "pendulum", "horizon": 4, "n_diffusion_steps": 4, "predict_epsilon": False,
+                                "dim": 8, "dim_mults": [1], "batch_size": 16, "steps": 30, "block_steps": 10,
+                                "checkpoint_every": 10, "warmup_steps": 0}))
+    return str(path)
+
+
+def stitch_settings(denoiser_config, n_samples):
+    return {"diffusion": denoiser_config, "reward": "true", "n_samples": n_samples, "T_gen": 8,
+            "guidance": {"action_scale": 0.3, "ratio": 0.5, "use_neg_grad": True, "normalize_grad": True,
+                         "clamp": False}}
+
+
+def train_log(run_dir):
+    from stitch_jax.diffusion.train import LOG_FILE
+
+    return run_dir / "stitch" / "denoiser" / LOG_FILE
+
+
+@pytest.fixture(scope="module")
+def interrupted_then_resumed(tmp_path_factory, denoiser_config):
+    """Run 1: good, then STITCH fails after its denoiser is trained (n_samples 0). Run 2 resumes with n_samples 4
+    and adds `reversed`."""
+    run_dir = tmp_path_factory.mktemp("run")
+    FIT_LOG.clear()
+    config = base_config(["good", "stitch"], stitch=stitch_settings(denoiser_config, 0))
+    with pytest.raises(ValueError, match="n_samples"):
+        runner.run_evaluation(config, run_dir, registry=REGISTRY, suite=SUITE, **QUIET)
+    first = json.loads((run_dir / "results.json").read_text())
+    log_lines = len(train_log(run_dir).read_text().splitlines())
+    fits_before = len(FIT_LOG)
+    config = base_config(["good", "stitch", "reversed"], stitch=stitch_settings(denoiser_config, 4))
+    second = runner.run_evaluation(config, run_dir, registry=REGISTRY, suite=SUITE, resume=True, **QUIET)
+    return run_dir, first, second, log_lines, fits_before
+
+
+def test_results_table_bolds_the_best_of_each_column_whoever_wins():
+    def record(name, log_rmse, spearman, regret):
+        return {"name": name, "fit_s": 1.0, "compile_s": 0.5, "estimate_s": 0.25,
+                "metrics": {"log_rmse": {"mean": log_rmse, "se": 0.01}, "spearman": {"mean": spearman, "se": 0.02},
+                            "regret_at_1": {"mean": regret, "se": 0.0}}}
+
+    records = [record("stitch", -1.5, 0.9, 0.1), record("fqe", -2.0, float("nan"), 0.1),
+               record("naive", -0.5, 0.95, 0.3)]
+    rows = {line.split(" | ")[0].strip("| "): line.split(" | ")[1:4]
+            for line in runner.results_table(records).splitlines()[2:]}
+    assert rows["fqe"][0] == "**-2.000 ± 0.010**" and rows["stitch"][0] == "-1.500 ± 0.010"  # a baseline wins
+    assert rows["naive"][1] == "**0.950 ± 0.020**" and rows["fqe"][1] == "n/a"  # NaN is never best
+    assert rows["stitch"][2].startswith("**") and rows["fqe"][2].startswith("**")  # ties: both bold
+    assert not rows["naive"][2].startswith("**") and not rows["stitch"][1].startswith("**")
+    assert runner.best_rows(records) == {"log_rmse": {1}, "spearman": {2}, "regret_at_1": {0, 1}}
+
+
+def test_cut_short_keeps_finished_results_and_resume_skips_them(interrupted_then_resumed):
+    run_dir, first, second, _, fits_before = interrupted_then_resumed
+    assert list(first["estimators"]) == ["good"] and "n_samples" in first["failed"]["stitch"]
+    assert fits_before == 1  # stitch does not use FIT_LOG; good was fitted once
+    assert [entry["values"] for entry in FIT_LOG] == [ORACLE[:2], ORACLE[::-1][:2]]  # good not refitted
+    assert second["estimators"]["good"] == first["estimators"]["good"]
+    assert list(second["estimators"]) == ["good", "stitch", "reversed"] and not second["failed"]
+    saved = json.loads((run_dir / "results.json").read_text())
+    assert list(saved["estimators"]) == ["good", "stitch", "reversed"]
+    with pytest.raises(FileExistsError, match="--resume"):
+        runner.run_evaluation(base_config(["good"]), run_dir, registry=REGISTRY, suite=SUITE, **QUIET)
+    with pytest.raises(ValueError, match="trials"):
+        runner.run_evaluation({**base_config(["good"]), "trials": 3}, run_dir, registry=REGISTRY, suite=SUITE,
+                              resume=True, **QUIET)
+
+
+def test_denoiser_training_resumes_from_its_checkpoint(interrupted_then_resumed):
+    run_dir, _, second, log_lines, _ = interrupted_then_resumed
+    denoiser = second["estimators"]["stitch"]["denoiser"]
+    assert denoiser["resumed_from_step"] == 30  # trained to the end in run 1, not trained again
+    assert len(train_log(run_dir).read_text().splitlines()) == log_lines == 3  # one line per 10-step block
+
+
+def test_results_json_md_and_figures(interrupted_then_resumed):
+    run_dir, _, second, _, _ = interrupted_then_resumed
+    P, K = SUITE.n_targets, 2
+    for name in ("good", "stitch", "reversed"):
+        record = second["estimators"][name]
+        assert np.asarray(record["estimates"]).shape == (K, P)
+        assert all(record[k] >= 0 for k in ("fit_s", "compile_s", "estimate_s"))
+        assert len(record["metrics"]["per_trial"]["spearman"]) == K
+    good, rev = second["estimators"]["good"]["metrics"], second["estimators"]["reversed"]["metrics"]
+    assert good["spearman"]["mean"] == pytest.approx(1.0) and good["regret_at_1"]["mean"] == 0.0
+    assert rev["spearman"]["mean"] == pytest.approx(-1.0) and rev["regret_at_1"]["mean"] == pytest.approx(1.0)
+    np.testing.assert_allclose(np.mean(second["estimators"]["good"]["estimates"], 0), ORACLE, atol=0.05)
+    assert FIT_LOG[-1] == {"values": ORACLE[::-1][:2], "horizon": 200, "gamma": 0.99, "task": "pendulum",
+                           "behavior": True, "n": 1000}  # the oracle's horizon and gamma, the suite's behavior
+    assert second["oracle"] == ORACLE and second["versions"]["jax"] == jax.__version__
+    assert second["device"]["backend"] == "cpu"
+    md = (run_dir / "results.md").read_text()
+    good_row = next(line for line in md.splitlines() if line.startswith("| good |"))
+    assert good_row.count("**") == 6  # the perfect baseline is bold in all three columns
+    assert next(line for line in md.splitlines() if line.startswith("| stitch |")).count("**") == 0
+    for name in ("scatter_good.png", "scatter_stitch.png", "rollouts_stitch.png"):
+        data = (run_dir / "figures" / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+    assert not (run_dir / "figures" / "rollouts_good.png").exists()  # Lookup has no rollouts
+
+
+def test_keys_do_not_depend_on_which_estimators_run(tmp_path, interrupted_then_resumed):
+    noisy = {"good": {"values": ORACLE, "noise": 5.0}}
+    alone = runner.run_evaluation({**base_config(["good"]), "fit": noisy}, tmp_path / "a", registry=REGISTRY,
+                                  suite=SUITE, figures=False, **QUIET)
+    both = runner.run_evaluation({**base_config(["reversed", "good"]), "fit": {**base_config([])["fit"], **noisy}},
+                                 tmp_path / "b", registry=REGISTRY, suite=SUITE, figures=False, **QUIET)
+    assert alone["estimators"]["good"]["estimates"] == both["estimators"]["good"]["estimates"]
+    est = np.asarray(alone["estimators"]["good"]["estimates"])
+    assert not np.allclose(est[0], est[1])  # trials differ
+
+
+def test_unavailable_estimators_are_skipped_or_strict(tmp_path, monkeypatch):
+    monkeypatch.setattr(runner, "estimator_classes", lambda: {})
+    state = runner.run_evaluation(base_config(["good", "naive"]), tmp_path / "r", registry=REGISTRY, suite=SUITE,
+                                  figures=False, **QUIET)
+    assert list(state["estimators"]) == ["good"] and "not implemented" in state["skipped"]["naive"]
+    assert "naive: skipped" in (tmp_path / "r" / "results.md").read_text()
+    with pytest.raises(runner.EstimatorUnavailable, match="naive"):
+        runner.run_evaluation(base_config(["naive"]), tmp_path / "s", suite=SUITE, strict=True, **QUIET)
+    with pytest.raises(ValueError, match="unknown estimator 'nope'"):
+        runner.run_evaluation(base_config(["nope"]), tmp_path / "t", suite=SUITE, **QUIET)
+    assert not (tmp_path / "t").exists()
+
+
+def test_cli_set_parses_nested_typed_keys():
+    args = cli.build_parser().parse_args([
+        "evaluate", "--task", "pendulum", "--trials", "4", "--estimators", "stitch,fqe",
+        "--set", "fit.stitch.n_samples=16", "--set", "fit.stitch.guidance.action_scale=1",
+        "--set", "fit.stitch.guidance.use_neg_grad=false", "--set", "fit.fqe.iterations=250",
+        "--set", "figures.rollout_dims=[0, 2]", "--set", "dataset_transitions=5000"])
+    config = cli.eval_config_from_args(args)
+    assert config["trials"] == 4 and config["estimators"] == ["stitch", "fqe"]
+    stitch = config["fit"]["stitch"]
+    assert stitch["n_samples"] == 16 and type(stitch["n_samples"]) is int
+    assert stitch["guidance"]["action_scale"] == 1.0 and type(stitch["guidance"]["action_scale"]) is float
+    assert stitch["guidance"]["use_neg_grad"] is False and stitch["reward"] == "true"
+    assert config["fit"]["fqe"] == {"iterations": 250} and config["figures"]["rollout_dims"] == [0, 2]
+    assert config["dataset_transitions"] == 5000  # a null default takes any JSON value
+
+
+@pytest.mark.parametrize("assignment, message", [
+    ("tirals=3", "unknown key 'tirals' in the top level; known: description, task"),
+    ("fit.stitch.guidance.scale=0.1", "unknown key 'scale' in fit.stitch.guidance"),
+    ("fit.nosuch.x=1", "unknown key 'nosuch' in fit"),
+    ("trials=many", "expected a int like 3, got 'many'"),
+    ("fit.stitch.guidance.clamp=1", "expected true or false"),
+    ("trials=0", "'trials' must be a positive int"),
+    ("seed.x=1", "seed is a int, not a section"),
+])
+def test_cli_set_rejects_unknown_keys_and_bad_values(assignment, message):
+    args = cli.build_parser().parse_args(["evaluate", "--task", "pendulum", "--set", assignment])
+    with pytest.raises(ValueError, match=message.replace("(", r"\(")):
+        cli.eval_config_from_args(args)
+
+
+def test_cli_rejects_malformed_set_and_a_config_of_another_task(capsys):
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["evaluate", "--task", "pendulum", "--set", "no_equals_sign"])
+    assert "KEY=VALUE" in capsys.readouterr().err
+    args = cli.build_parser().parse_args(["evaluate", "--task", "hopper", "--config",
+                                          "experiments/configs/eval/pendulum.json"])
+    with pytest.raises(SystemExit, match="not --task 'hopper'"):
+        cli.eval_config_from_args(args)
+
+
+@pytest.mark.parametrize("task, samples, scale, window", [
+    ("pendulum", 32, 0.3, 8), ("hopper", 50, 0.5, 8), ("walker2d", 50, 0.5, 8), ("halfcheetah", 50, 0.5, 4)])
+def test_eval_configs_are_complete(task, samples, scale, window):
+    """Every committed eval config validates, names all ten estimators, and its denoiser and guidance build."""
+    from stitch_jax.diffusion.config import DiffusionConfig
+    from stitch_jax.diffusion.guidance import GuidanceConfig
+
+    config = runner.load_config(f"experiments/configs/eval/{task}.json")
+    assert config["task"] == task and config["estimators"] == list(runner.ESTIMATOR_NAMES)
+    assert set(config["fit"]) == set(runner.ESTIMATOR_NAMES)
+    stitch = config["fit"]["stitch"]
+    raw = json.loads(pathlib.Path(stitch["diffusion"]).read_text())
+    assert raw.pop("task", task) == task
+    assert DiffusionConfig.from_dict(raw).horizon == window
+    assert GuidanceConfig(**stitch["guidance"]).action_scale == scale and stitch["n_samples"] == samples
+    assert "T_gen" not in stitch  # the oracle's horizon
