@@ -381,6 +381,9 @@ def write_results(run_dir: pathlib.Path, state: dict) -> None:
         lines.append(f"- {name}: skipped ({reason})")
     for name, reason in state["failed"].items():
         lines.append(f"- {name}: FAILED ({reason})")
+    for r in records:
+        for what, reason in r.get("figure_errors", {}).items():
+            lines.append(f"- {r['name']}: {what} figure failed ({reason})")
     _write_atomic(run_dir / RESULTS_MD, "\n".join(lines).rstrip() + "\n")
 
 
@@ -478,7 +481,8 @@ def run_evaluation(config: dict, run_dir, *, suite=None, registry: dict | None =
             log(f"{tag}: skipped, {unavailable[name]}")
             continue
         try:
-            record = _run_one(name, classes[name], settings, config, suite, data, run_dir, progress, figures, log, tag)
+            record, estimator = _run_one(name, classes[name], settings, config, suite, data, run_dir, progress,
+                                         log, tag)
         except Exception as err:
             state["failed"][name] = f"{type(err).__name__}: {err}"
             write_results(run_dir, state)
@@ -486,13 +490,16 @@ def run_evaluation(config: dict, run_dir, *, suite=None, registry: dict | None =
             raise
         state["estimators"][name] = record
         write_results(run_dir, state)
+        if figures:
+            _figures(name, record, estimator, config, suite, run_dir, log, tag)
+            write_results(run_dir, state)
     state["total_s"] = time.perf_counter() - started
     write_results(run_dir, state)
     return state
 
 
-def _run_one(name, cls, settings, config, suite, data, run_dir, progress, figures, log, tag) -> dict:
-    """Fit, compile, estimate and score one estimator; writes its figures; returns its results record."""
+def _run_one(name, cls, settings, config, suite, data, run_dir, progress, log, tag) -> tuple:
+    """Fit, compile, estimate and score one estimator; returns (its results record, the fitted estimator)."""
     from stitch_jax.estimators.base import evaluate
 
     log(f"{tag}: fitting {cls.__name__}")
@@ -510,17 +517,43 @@ def _run_one(name, cls, settings, config, suite, data, run_dir, progress, figure
     log(f"{tag}: Log-RMSE {_fmt(m['log_rmse'])}, Spearman {_fmt(m['spearman'])}, Regret@1 "
         f"{_fmt(m['regret_at_1'])} (fit {fit_s:.1f} s, compile {result['compile_s']:.1f} s, estimate "
         f"{result['estimate_s']:.1f} s)")
-    if figures:
-        from stitch_jax import figures as plots
+    return record, estimator
 
-        out = run_dir / FIGURES
-        out.mkdir(exist_ok=True)
-        record["figures"] = [str(plots.scatter(record, suite, out / f"scatter_{name}.png"))]
-        if callable(getattr(estimator, "rollouts", None)) and config["figures"]["rollout_samples"] > 0:
-            record["figures"].append(str(plots.rollouts_beside_real(
-                estimator, suite, estimator_key(config["seed"], name, "figures"), out / f"rollouts_{name}.png",
-                n_samples=config["figures"]["rollout_samples"], dims=config["figures"]["rollout_dims"])))
-    return record
+
+def has_rollouts(estimator) -> bool:
+    """Whether `estimator.rollouts(target_params, key)` is its public rollout method (StitchOPE's signature)."""
+    method = getattr(estimator, "rollouts", None)
+    if not callable(method):
+        return False
+    try:
+        inspect.signature(method).bind(None, None)
+    except TypeError:
+        return False
+    return True
+
+
+def _figures(name, record, estimator, config, suite, run_dir, log, tag) -> None:
+    """Write the estimator's figures into `run_dir/figures`; their paths go to `record["figures"]`. A figure that
+    fails is reported in `record["figure_errors"]` (the estimates are already saved)."""
+    from stitch_jax import figures as plots
+
+    out = run_dir / FIGURES
+    out.mkdir(exist_ok=True)
+    settings = config["figures"]
+    jobs = [("scatter", lambda: plots.scatter(record, suite, out / f"scatter_{name}.png"))]
+    if settings["rollout_samples"] > 0 and has_rollouts(estimator):
+        jobs.append(("rollouts", lambda: plots.rollouts_beside_real(
+            estimator, suite, estimator_key(config["seed"], name, "figures"), out / f"rollouts_{name}.png",
+            n_samples=settings["rollout_samples"], dims=settings["rollout_dims"])))
+    record["figures"], errors = [], {}
+    for what, job in jobs:
+        try:
+            record["figures"].append(str(job()))
+        except Exception as err:  # a broken figure must not discard finished estimates
+            errors[what] = f"{type(err).__name__}: {err}"
+            log(f"{tag}: {what} figure failed: {errors[what]}")
+    if errors:
+        record["figure_errors"] = errors
 
 
 def print_summary(state: dict, run_dir, out=sys.stdout) -> None:

@@ -54,8 +54,19 @@ class Lookup(BatchedEstimator):
         return v, first_nonfinite(v)
 
 
+class LookupWithRollouts(Lookup):
+    """Lookup plus `rollouts`: real pendulum rollouts of 6 rows, shifted by +0.5, cut after step 3 of sample 0."""
+
+    def rollouts(self, target_params, key):
+        from stitch_jax.diffusion.stitch import Rollouts
+        from stitch_jax.envs.rollout import rollout_trajectories
+
+        real = rollout_trajectories(SUITE.task, SUITE.policy, target_params, key, 3, horizon=6)
+        return Rollouts(states=real.states + 0.5, actions=real.actions, alive=real.alive.at[:, 0, 3:].set(False))
+
+
 SUITE = load_suite("pendulum")
-REGISTRY = {"good": Lookup, "reversed": Lookup, "failing": Lookup}
+REGISTRY = {"good": Lookup, "reversed": LookupWithRollouts, "failing": Lookup}
 ORACLE = SUITE.oracle_values.tolist()
 
 
@@ -98,7 +109,8 @@ def interrupted_then_resumed(tmp_path_factory, denoiser_config):
     first = json.loads((run_dir / "results.json").read_text())
     log_lines = len(train_log(run_dir).read_text().splitlines())
     fits_before = len(FIT_LOG)
-    config = base_config(["good", "stitch", "reversed"], stitch=stitch_settings(denoiser_config, 4))
+    config = {**base_config(["good", "stitch", "reversed"], stitch=stitch_settings(denoiser_config, 4)),
+              "figures": {"rollout_samples": 2, "rollout_dims": [2, 0, 7]}}
     second = runner.run_evaluation(config, run_dir, registry=REGISTRY, suite=SUITE, resume=True, **QUIET)
     return run_dir, first, second, log_lines, fits_before
 
@@ -163,10 +175,50 @@ def test_results_json_md_and_figures(interrupted_then_resumed):
     good_row = next(line for line in md.splitlines() if line.startswith("| good |"))
     assert good_row.count("**") == 6  # the perfect baseline is bold in all three columns
     assert next(line for line in md.splitlines() if line.startswith("| stitch |")).count("**") == 0
-    for name in ("scatter_good.png", "scatter_stitch.png", "rollouts_stitch.png"):
+    for name in ("scatter_good.png", "scatter_stitch.png", "rollouts_stitch.png", "rollouts_reversed.png"):
         data = (run_dir / "figures" / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
     assert not (run_dir / "figures" / "rollouts_good.png").exists()  # Lookup has no rollouts
+
+
+def test_rollout_figure_draws_generated_beside_real_states():
+    """Generated = real + 0.5 (same key scheme): the right column's lines are the left's shifted by 0.5, rows are
+    the state dims asked for (dim 7 does not exist and is dropped), and rows after termination are not drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from stitch_jax import figures
+    from stitch_jax.envs.rollout import rollout_trajectories
+
+    estimator = LookupWithRollouts(SUITE.policy, SUITE.target_params, ORACLE, 0.0)
+    captured = {}
+    save = plt.Figure.savefig
+    plt.Figure.savefig = lambda fig, path, **kw: captured.setdefault("fig", fig)
+    try:
+        figures.rollouts_beside_real(estimator, SUITE, jax.random.PRNGKey(0), "unused.png", n_samples=2,
+                                     dims=[2, 0, 7], policy_index=4)
+    finally:
+        plt.Figure.savefig = save
+    axes = np.asarray(captured["fig"].axes).reshape(2, 2)
+    assert [ax.get_ylabel() for ax in axes[:, 0]] == ["θ̇ (rad/s)", "cos θ"]
+    assert axes[0, 0].get_title() == "real environment" and axes[0, 1].get_title() == "generated (lookup)"
+    k_gen, k_real = jax.random.split(jax.random.PRNGKey(0))
+    params = jax.tree_util.tree_map(lambda x: x[4:5], SUITE.target_params)
+    want_real = np.asarray(rollout_trajectories(SUITE.task, SUITE.policy, params, k_real, 2, horizon=6).states)
+    want_gen = np.asarray(estimator.rollouts(params, k_gen).states)
+    real = [line.get_ydata() for line in axes[1, 0].get_lines()]
+    generated = [line.get_ydata() for line in axes[1, 1].get_lines()]
+    assert len(real) == len(generated) == 3  # 2 rollouts and their mean
+    np.testing.assert_allclose(real[0], want_real[0, 0, :, 0], rtol=1e-6)
+    np.testing.assert_allclose(real[2], want_real[0, :, :, 0].mean(0), rtol=1e-5)
+    np.testing.assert_allclose(generated[1], want_gen[0, 1, :, 0], rtol=1e-6)  # sample 1: alive throughout
+    np.testing.assert_allclose(generated[0][:4], want_gen[0, 0, :4, 0], rtol=1e-6)  # sample 0: rows 0..3 drawn
+    assert np.isnan(generated[0][4:]).all() and not np.isnan(real[0]).any()
+    np.testing.assert_allclose(generated[2][4:], want_gen[0, 1, 4:, 0], rtol=1e-6)  # mean of the alive one
+    assert "oracle value" in captured["fig"].texts[0].get_text() and "policy 4" in captured["fig"].texts[0].get_text()
+    plt.close(captured["fig"])
 
 
 def test_keys_do_not_depend_on_which_estimators_run(tmp_path, interrupted_then_resumed):
@@ -250,3 +302,28 @@ def test_eval_configs_are_complete(task, samples, scale, window):
     assert DiffusionConfig.from_dict(raw).horizon == window
     assert GuidanceConfig(**stitch["guidance"]).action_scale == scale and stitch["n_samples"] == samples
     assert "T_gen" not in stitch  # the oracle's horizon
+
+
+class BrokenRollouts(Lookup):
+    def rollouts(self, target_params, key):
+        raise RuntimeError("no rollouts today")
+
+
+class OtherRollouts(Lookup):
+    def rollouts(self, diffusion, params, init_states, key):  # an internal helper, not the public signature
+        raise AssertionError("must not be called")
+
+
+def test_a_failing_figure_keeps_the_estimates_and_other_signatures_are_not_drawn(tmp_path):
+    assert runner.has_rollouts(LookupWithRollouts(SUITE.policy, None, ORACLE, 0.0))
+    assert not runner.has_rollouts(OtherRollouts(SUITE.policy, None, ORACLE, 0.0))
+    assert not runner.has_rollouts(Lookup(SUITE.policy, None, ORACLE, 0.0))
+    registry = {"good": BrokenRollouts, "reversed": OtherRollouts}
+    state = runner.run_evaluation(base_config(["good", "reversed"]), tmp_path, registry=registry, suite=SUITE,
+                                  **QUIET)
+    good = state["estimators"]["good"]
+    assert good["figure_errors"] == {"rollouts": "RuntimeError: no rollouts today"}
+    assert [pathlib.Path(f).name for f in good["figures"]] == ["scatter_good.png"]
+    assert [pathlib.Path(f).name for f in state["estimators"]["reversed"]["figures"]] == ["scatter_reversed.png"]
+    assert json.loads((tmp_path / "results.json").read_text())["estimators"]["good"]["figure_errors"]
+    assert "good: rollouts figure failed (RuntimeError: no rollouts today)" in (tmp_path / "results.md").read_text()
