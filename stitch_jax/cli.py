@@ -113,7 +113,7 @@ def eval_config_from_args(args) -> dict:
     from stitch_jax import runner
 
     path = args.config or f"experiments/configs/eval/{args.task}.json"
-    config = runner.load_config(runner._resolve_path(path))
+    config = runner.load_config(runner.resolve_path(path))
     if config["task"] != args.task:
         raise SystemExit(f"{path} is the eval config of task {config['task']!r}, not --task {args.task!r}")
     if args.estimators is not None:

@@ -15,7 +15,7 @@ def run_demo(out="runs/demo", *, overrides=(), resume: bool = False, progress: b
     """
     from stitch_jax import runner
 
-    config = runner.load_config(runner._resolve_path(DEMO_CONFIG))
+    config = runner.load_config(runner.resolve_path(DEMO_CONFIG))
     for key, text in overrides:
         config = runner.apply_override(config, key, text)
     state = runner.run_evaluation(config, out, resume=resume, overwrite=True, progress=progress)

@@ -229,7 +229,7 @@ def estimator_key(seed: int, name: str, purpose: str):
     return jax.random.fold_in(base, PURPOSE[purpose])
 
 
-def _resolve_path(path) -> pathlib.Path:
+def resolve_path(path) -> pathlib.Path:
     """`path` as given, or, when relative and missing from the working directory, under the source checkout."""
     path = pathlib.Path(path)
     in_checkout = pathlib.Path(__file__).resolve().parents[1] / path
@@ -243,7 +243,7 @@ def _denoiser(spec, overrides, data, key, work_dir: pathlib.Path, progress: bool
     from stitch_jax.diffusion.config import DiffusionConfig
     from stitch_jax.diffusion.train import latest_checkpoint, load_trained_diffusion, train_diffusion
 
-    path = _resolve_path(spec)
+    path = resolve_path(spec)
     if path.is_dir():
         if overrides:
             raise ValueError(f"diffusion_overrides given for the trained run directory {path}")
