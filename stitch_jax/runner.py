@@ -561,6 +561,10 @@ def print_summary(state: dict, run_dir, out=sys.stdout) -> None:
     run_dir = pathlib.Path(run_dir)
     print((run_dir / RESULTS_MD).read_text(), file=out)
     figs = [f for r in state["estimators"].values() for f in r.get("figures", [])]
+    spent = {name: r["fit_s"] + r["compile_s"] + r["estimate_s"] for name, r in state["estimators"].items()}
+    if "total_s" in state:
+        print(f"run time {state['total_s']:.1f} s; per estimator (fit + compile + estimate): "
+              + ", ".join(f"{name} {s:.1f} s" for name, s in spent.items()), file=out)
     print(f"results: {run_dir / RESULTS_JSON}, {run_dir / RESULTS_MD}", file=out)
     if figs:
         print(f"figures ({len(figs)}) in {run_dir / FIGURES}: " + ", ".join(pathlib.Path(f).name for f in figs),

@@ -327,3 +327,15 @@ def test_a_failing_figure_keeps_the_estimates_and_other_signatures_are_not_drawn
     assert [pathlib.Path(f).name for f in state["estimators"]["reversed"]["figures"]] == ["scatter_reversed.png"]
     assert json.loads((tmp_path / "results.json").read_text())["estimators"]["good"]["figure_errors"]
     assert "good: rollouts figure failed (RuntimeError: no rollouts today)" in (tmp_path / "results.md").read_text()
+
+
+def test_print_summary_names_the_table_times_and_files(interrupted_then_resumed):
+    import io
+
+    run_dir, _, second, _, _ = interrupted_then_resumed
+    out = io.StringIO()
+    runner.print_summary(second, run_dir, out=out)
+    text = out.getvalue()
+    assert text.startswith((run_dir / "results.md").read_text())
+    assert f"run time {second['total_s']:.1f} s" in text and "stitch " in text.split("per estimator")[1]
+    assert str(run_dir / "figures") in text and "rollouts_stitch.png" in text
