@@ -11,9 +11,10 @@ from stitch_jax.estimators.dre import DRE, laplace_kernel, median_distance
 TASK, POLICY = probe.make_probe(), probe.PROBE_POLICY
 TARGETS = probe.linear_gaussian_params([[-0.3, -0.4], [-0.5, -0.6], [-0.1, -0.3]], [0.0, 0.1, -0.1],
                                        np.log([0.6, 0.5, 0.45]))
-# Tolerance: with the default 3000 steps the weight nets left errors of 0.1-0.45 on this data (measured over
-# seeds: minibatch MMD noise), 6000 steps under 0.25; 0.6 is about 6% of V and keeps the ranking check meaningful
-# (the targets are 0.8 and 1.4 apart).
+# Tolerance: exact values are 8.96, 9.77, 9.48. With the default 3000 steps the errors here were +0.36/+0.48/+0.40
+# (a shared upward shift; over other seeds and targets 0.1-0.45, and under 0.25 with 6000 steps: minibatch MMD
+# noise and kernel smoothing); 0.6 is about 6% of V. The ranking check (closest pair 0.29 apart) holds because
+# the error is mostly a common shift.
 TOLERANCE = 0.6
 
 

@@ -11,9 +11,9 @@ from stitch_jax.estimators.fqe import FQE, CriticConfig, horizon_sum
 TASK, POLICY = probe.make_probe(), probe.PROBE_POLICY
 TARGETS = probe.linear_gaussian_params([[-0.3, -0.4], [-0.5, -0.6], [-0.1, -0.3]], [0.0, 0.1, -0.1],
                                        np.log([0.6, 0.5, 0.45]))
-# Tolerance: with the default 2000 critic steps, FQE / DR values on this data moved by about ±0.15 between seeds
-# (SGD noise of the critics); 0.35 is over twice that, about 4% of V, and under half the smallest gap (0.8)
-# between the three targets, so the ranking must come out right too.
+# Tolerance: exact values are 8.96, 9.77, 9.48. With the default 2000 critic steps the errors here were at most
+# 0.2 (FQE +0.09/-0.04/-0.04, DR -0.01/+0.01/+0.20), and the critics' SGD noise moved values by about ±0.15
+# between seeds; 0.35 is under 4% of V. The ranking check is the sharper one (the closest pair is 0.29 apart).
 TOLERANCE = 0.35
 
 
