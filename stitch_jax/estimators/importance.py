@@ -10,7 +10,8 @@ over the E complete episodes cut at H (T_i = min(L_i, H)). In WPDIS an episode t
 in the denominator with its weight frozen at termination and reward 0 (the absorbing-state convention, which
 keeps WPDIS consistent when episodes terminate); the reference instead normalises over survivors only (spec §6),
 which conditions on survival. Without termination the two agree. Self-normalisation is done in log space
-(softmax of the cumulative log-weights), so large weights do not overflow.
+(softmax of the cumulative log-weights), so large weights do not overflow; PDIS forms the weights themselves, and
+a weight beyond float32 range (e.g. unclipped ratios over a long horizon) is reported as a non-finite value.
 
 Hyperparameters: `log_ratio_clip` — "reference" (default: PDIS (−4, 2), WPDIS (−6, 2), the reference values), a
 pair (lo, hi), or None for the unbiased, unclipped estimators. `resample` (default True): each (trial, policy) bootstrap-resamples the
