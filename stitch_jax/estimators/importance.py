@@ -14,9 +14,9 @@ which conditions on survival. Without termination the two agree. Self-normalisat
 a weight beyond float32 range (e.g. unclipped ratios over a long horizon) is reported as a non-finite value.
 
 Hyperparameters: `log_ratio_clip` — "reference" (default: PDIS (−4, 2), WPDIS (−6, 2), the reference values), a
-pair (lo, hi), or None for the unbiased, unclipped estimators. `resample` (default True): each (trial, policy) bootstrap-resamples the
-E episodes with replacement from its key; False uses every episode once. Per-sample values: PDIS gives one per
-resampled episode `[E]`; WPDIS, being self-normalised, gives the single estimate `[1]`.
+pair (lo, hi), or None for the unbiased, unclipped estimators. `resample` (default True): each (trial, policy)
+bootstrap-resamples the E episodes with replacement from its key; False uses every episode once. Per-sample
+values: PDIS gives one per resampled episode `[E]`; WPDIS, being self-normalised, gives the single estimate `[1]`.
 Assumptions: the behavior policy is known (`behavior=(policy, params)`) or behavior-cloned from the data, and both
 policies have normalised densities; timeouts are not terminals; incomplete episodes are dropped.
 """
