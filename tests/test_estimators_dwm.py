@@ -54,8 +54,8 @@ def test_actions_are_target_policy_draws_at_the_generated_states():
 def test_all_terminal_value_is_the_first_reward_in_closed_form():
     task = probe.make_probe()
     n = 4000
-    est = DWM(untrained_diffusion(), TrueReward(task.true_reward), probe.PROBE_POLICY, horizon=task.horizon,
-              gamma=task.gamma, n_samples=n, task=task, is_terminal=lambda o: jnp.ones(o.shape[:-1], bool))
+    est = DWM(untrained_diffusion(), TrueReward(task.true_reward), probe.PROBE_POLICY, horizon=5, gamma=task.gamma,
+              n_samples=n, task=task, is_terminal=lambda o: jnp.ones(o.shape[:-1], bool))
     samples = est.estimate_samples(TARGETS, jax.random.PRNGKey(3))[0]
     se = samples.std(axis=1) / np.sqrt(n)
     np.testing.assert_array_less(np.abs(samples.mean(axis=1) - probe.probe_value(TARGETS, horizon=1)), 4 * se)
@@ -94,12 +94,12 @@ def test_probe_values_close_to_exact_v_pi():
 
 
 def test_pendulum_suite_end_to_end():
-    """All 10 pendulum targets with the default learned reward; an 8-row window model (10 training steps), 29
-    chained chunks for H = 200."""
+    """All 10 pendulum targets with the exact reward; an 8-row window model (10 training steps), 29 chained chunks
+    for H = 200. Every step's reward is <= 0, so every value is."""
     suite = load_suite("pendulum")
-    config = DiffusionConfig(horizon=8, n_diffusion_steps=2, predict_epsilon=False, dim=8, dim_mults=(1, 2),
+    config = DiffusionConfig(horizon=8, n_diffusion_steps=2, predict_epsilon=False, dim=8, dim_mults=(1,),
                              batch_size=8, steps=10, block_steps=10, checkpoint_every=0)
-    est = DWM.fit(suite.dataset(2_000), suite.policy, jax.random.PRNGKey(0), task=suite.task, diffusion=config,
-                  n_samples=2, progress=False)
+    est = DWM.fit(suite.dataset(2_000), suite.policy, jax.random.PRNGKey(0), task=suite.task, reward="true",
+                  diffusion=config, n_samples=2, progress=False)
     values = est.estimate(suite.target_params, jax.random.PRNGKey(1))
-    assert values.shape == (1, suite.n_targets) and np.isfinite(values).all()
+    assert values.shape == (1, suite.n_targets) and np.isfinite(values).all() and np.all(values <= 0)

@@ -38,14 +38,14 @@ PROBE_CONFIG = DiffusionConfig(horizon=20, n_diffusion_steps=8, predict_epsilon=
                                ema_decay=0.99, block_steps=400, checkpoint_every=0)
 
 
-def untrained_pgd(horizon, is_terminal=None, guidance=GuidanceConfig.unguided()):
+def untrained_pgd(horizon, is_terminal=None):
     config = DiffusionConfig(horizon=4, n_diffusion_steps=4, dim=8, dim_mults=(1, 2), steps=1)
     params = jax.jit(lambda k: init_params(make_model(config, 3), k))(jax.random.PRNGKey(0))
     diffusion = TrainedDiffusion(config=config, obs_dim=2, act_dim=1, params=params, schedule=cosine_schedule(4),
                                  normalizer=Normalizer(jnp.zeros(3), jnp.ones(3)))
     ones = TrueReward(lambda o, a: jnp.ones(o.shape[:-1]))
     return PGD(diffusion, ones, probe.PROBE_POLICY, horizon=horizon, gamma=0.9, n_samples=8, task=probe.make_probe(),
-               is_terminal=is_terminal, guidance=guidance)
+               is_terminal=is_terminal, guidance=GuidanceConfig.unguided())
 
 
 def test_one_window_cut_at_the_horizon_gives_exact_values():
@@ -56,21 +56,6 @@ def test_one_window_cut_at_the_horizon_gives_exact_values():
     np.testing.assert_allclose(values, sum(0.9**t for t in range(7)), rtol=1e-6)
     dead = untrained_pgd(7, is_terminal=lambda o: jnp.ones(o.shape[:-1], bool))
     np.testing.assert_allclose(dead.estimate(TARGETS, jax.random.PRNGKey(0)), 1.0, rtol=1e-6)
-
-
-def test_guidance_numbers_reuse_the_program_and_negative_guidance_is_refused():
-    task = probe.make_probe()
-    est = untrained_pgd(7, guidance=PGD_GUIDANCE)
-    est.reward = TrueReward(task.true_reward)
-    key = jax.random.PRNGKey(1)
-    strong = est.estimate(TARGETS, key)
-    est.guidance = PGD_GUIDANCE.replace(action_scale=0.05)
-    assert not np.allclose(est.estimate(TARGETS, key), strong) and est.n_compiled == 1
-    with pytest.raises(ValueError, match="use_neg_grad"):
-        PGD(est.diffusion, est.reward, probe.PROBE_POLICY, horizon=7, gamma=0.9, task=task,
-            guidance=GuidanceConfig.d4rl())
-    with pytest.raises(ValueError, match="score mode"):
-        PGD(est.diffusion, est.reward, probe.PROBE_POLICY, horizon=7, gamma=0.9, task=task, score_mode="exact")
 
 
 @pytest.fixture(scope="module")
@@ -91,6 +76,25 @@ def test_probe_estimates_track_the_mean_action_value(probe_pgd):
     assert abs(values[1] - v_mean[1]) < abs(values[1] - v_pi[1])
 
 
+def test_guidance_numbers_reuse_the_program_and_negative_guidance_is_refused(probe_pgd):
+    est, _ = probe_pgd
+    key = jax.random.PRNGKey(2)
+    default = est.estimate(TARGETS, key)
+    compiled = est.n_compiled
+    est.guidance = PGD_GUIDANCE.replace(action_scale=0.05)
+    try:
+        weaker = est.estimate(TARGETS, key)
+    finally:
+        est.guidance = PGD_GUIDANCE
+    assert not np.allclose(weaker, default) and est.n_compiled == compiled
+    with pytest.raises(ValueError, match="use_neg_grad"):
+        PGD(est.diffusion, est.reward, probe.PROBE_POLICY, horizon=7, gamma=0.9, task=probe.make_probe(),
+            guidance=GuidanceConfig.d4rl())
+    with pytest.raises(ValueError, match="score mode"):
+        PGD(est.diffusion, est.reward, probe.PROBE_POLICY, horizon=7, gamma=0.9, task=probe.make_probe(),
+            score_mode="exact")
+
+
 def test_probe_unguided_window_model_reproduces_the_behavior_value(probe_pgd):
     est, behavior = probe_pgd
     guidance, est.guidance = est.guidance, GuidanceConfig.unguided()
@@ -104,7 +108,7 @@ def test_probe_unguided_window_model_reproduces_the_behavior_value(probe_pgd):
 def test_pendulum_suite_end_to_end():
     """All 10 pendulum targets; a 32-row window model (10 training steps) sampled as one 200-row window."""
     suite = load_suite("pendulum")
-    config = DiffusionConfig(horizon=32, n_diffusion_steps=2, predict_epsilon=False, dim=8, dim_mults=(1, 2),
+    config = DiffusionConfig(horizon=32, n_diffusion_steps=2, predict_epsilon=False, dim=8, dim_mults=(1,),
                              batch_size=8, steps=10, block_steps=10, checkpoint_every=0)
     est = PGD.fit(suite.dataset(2_000), suite.policy, jax.random.PRNGKey(0), task=suite.task, reward="true",
                   diffusion=config, n_samples=2, progress=False)

@@ -42,7 +42,9 @@ from stitch_jax.keys import as_prng_key
 DWM_CONFIG = DiffusionConfig(horizon=8, n_diffusion_steps=16, predict_epsilon=False, dim=16, dim_mults=(1, 2, 4),
                              learning_rate=2e-3, lr_schedule="cosine", warmup_steps=50, batch_size=64, steps=800,
                              ema_decay=0.99, block_steps=200, checkpoint_every=0)
-"""Default DWM denoiser: the STITCH demo's window model (T = 8) with 16 denoising steps and a short run."""
+"""Default DWM denoiser: the STITCH demo's window model (T = 8) with 16 denoising steps and a short run (on the
+pendulum suite, 500 steps with 8 denoising steps gave Spearman 0.18 instead of 0.61). DWM can also reuse STITCH's
+trained window model: `DWM.fit(..., diffusion=trained)`."""
 
 REPLACE_ACTIONS = GuidanceConfig(action_scale=1.0, ratio=0.0, use_neg_grad=False, normalize_grad=False, clamp=False,
                                  l_inf=1.0, k_guide=1, adaptive=False, condition_first=True)

@@ -6,7 +6,7 @@ Model. The same trajectory denoiser as STITCH (`stitch_jax.diffusion`: TemporalU
 Generation. Each rollout is ONE window of L rows, L = H rounded up to a multiple of 2^(len(dim_mults) − 1)
 (pendulum: H = 200, L = 200; probe: H = 20, L = 20), sampled by `sample_chunk` with row 0's state fixed to an
 initial state from `task.reset` (else a dataset episode start) and only the target policy's score as guidance
-(`GuidanceConfig` with `use_neg_grad=False`; no behavior term). Rows L > H are dropped. The horizon is reached
+(`GuidanceConfig` with `use_neg_grad=False`; no behavior term). Rows t >= H are dropped. The horizon is reached
 without any stitching: the U-Net is fully convolutional (its parameters do not depend on the window length), so
 the model trained on T-row windows denoises an L-row window directly, as PGD's own U-Net samples sequences longer
 than its training windows. Consequence: when L > T the model must extrapolate beyond the temporal context it
@@ -16,8 +16,11 @@ trajectories that long — the long-horizon failure mode the paper contrasts wit
 
 Value. Mean over samples of Σ_{t<H} γᵗ r̂(s_t, a_t) over alive rows (alive[t] iff s_1 .. s_t are healthy under
 the task's termination predicate — the initial state is not checked, as in `rollout_returns`; the transition
-into termination counts), with r̂ a fitted `RewardModel`
-(default) or the task's exact reward (`reward="true"`).
+into termination counts), with r̂ a fitted `RewardModel` (default) or the task's exact reward (`reward="true"`).
+
+What it estimates. The row-normalised target score pulls every action towards the policy's mean action at every
+denoising step, so most of π's action noise is removed: for a stochastic target the estimate tracks the value of
+its mean action rather than V^π (`tests/test_estimators_pgd.py` checks this on the probe task).
 
 Differences from PGD's code (spec §9.3): DDPM with the STITCH denoiser instead of EDM; rewards from a reward
 model instead of generated reward channels; the first state is inpainted (PGD samples it freely); guidance is
@@ -42,10 +45,10 @@ from stitch_jax.estimators.synthetic import (alive_from_healthy, check_fit_input
 from stitch_jax.keys import as_prng_key
 from stitch_jax.policies.scores import MODES, score
 
-PGD_CONFIG = DiffusionConfig(horizon=32, n_diffusion_steps=16, predict_epsilon=False, dim=16, dim_mults=(1, 2, 4),
-                             learning_rate=2e-3, lr_schedule="cosine", warmup_steps=50, batch_size=32, steps=600,
+PGD_CONFIG = DiffusionConfig(horizon=32, n_diffusion_steps=8, predict_epsilon=False, dim=16, dim_mults=(1, 2, 4),
+                             learning_rate=2e-3, lr_schedule="cosine", warmup_steps=50, batch_size=16, steps=400,
                              ema_decay=0.99, block_steps=200, checkpoint_every=0)
-"""Default PGD denoiser: 32-row windows, 16 denoising steps, a small U-Net and a short run (CPU-fast defaults)."""
+"""Default PGD denoiser: 32-row windows, 8 denoising steps, a small U-Net and a short run (CPU-fast defaults)."""
 
 PGD_GUIDANCE = GuidanceConfig(action_scale=0.3, ratio=0.0, use_neg_grad=False, normalize_grad=True, clamp=False,
                               l_inf=1.0, k_guide=1, adaptive=False)
@@ -72,7 +75,7 @@ class PGD(BatchedEstimator):
     bad_what = "step"
 
     def __init__(self, diffusion, reward, target_policy, *, horizon: int, gamma: float,
-                 guidance: GuidanceConfig | None = None, n_samples: int = 32, score_mode: str = "autodiff",
+                 guidance: GuidanceConfig | None = None, n_samples: int = 16, score_mode: str = "autodiff",
                  task=None, init_states=None, is_terminal: Callable | None = None, unroll: int = 1):
         self.guidance = PGD_GUIDANCE if guidance is None else guidance
         if not isinstance(self.guidance, GuidanceConfig):

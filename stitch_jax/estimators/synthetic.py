@@ -51,8 +51,8 @@ def horizon_and_gamma(task, horizon, gamma, who: str) -> tuple[int, float]:
     return int(horizon), float(gamma)
 
 
-FAST_REWARD = dict(n_members=2, max_epochs=6, steps_per_epoch=250, patience=2)
-"""Default `RewardModel.fit` settings of these estimators (≈ 1500 Adam steps per member; the RewardModel defaults
+FAST_REWARD = dict(n_members=2, max_epochs=4, steps_per_epoch=250, patience=2)
+"""Default `RewardModel.fit` settings of these estimators (1000 Adam steps per member; the RewardModel defaults
 train up to 200 epochs): enough for the smooth rewards of the demo and probe tasks, and fast on a CPU."""
 
 
