@@ -26,12 +26,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stitch_jax.data.dataset import Transitions
+from stitch_jax.data.transitions import Transitions
 from stitch_jax.data.normalize import Normalizer
 from stitch_jax.diffusion.config import DiffusionConfig
 from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.schedule import cosine_schedule
-from stitch_jax.diffusion.stitch import num_chunks
+from stitch_jax.diffusion.stitching import num_chunks
 from stitch_jax.diffusion.train import TrainedDiffusion, make_model
 from stitch_jax.envs.mjx_tasks import hopper_is_terminal
 from stitch_jax.estimators.stitch import StitchOPE

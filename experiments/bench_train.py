@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stitch_jax.data.dataset import Transitions
+from stitch_jax.data.transitions import Transitions
 from stitch_jax.data.normalize import Normalizer
 from stitch_jax.data.windows import window_starts
 from stitch_jax.diffusion.config import DiffusionConfig

@@ -39,7 +39,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # the repo
 from stitch_jax.diffusion.config import DiffusionConfig  # noqa: E402
 from stitch_jax.diffusion.guidance import GuidanceConfig  # noqa: E402
 from stitch_jax.diffusion.sampler import sample_chunk  # noqa: E402
-from stitch_jax.diffusion.stitch import stitch  # noqa: E402
+from stitch_jax.diffusion.stitching import stitch  # noqa: E402
 from stitch_jax.diffusion.train import train_diffusion  # noqa: E402
 from stitch_jax.envs import toy  # noqa: E402
 from stitch_jax.policies.scores import score  # noqa: E402

@@ -17,7 +17,7 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from stitch_jax.data.dataset import Transitions
+from stitch_jax.data.transitions import Transitions
 from stitch_jax.data.normalize import Normalizer
 
 

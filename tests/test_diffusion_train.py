@@ -14,7 +14,7 @@ import pytest
 from jax import lax
 
 from stitch_jax import checkpoint
-from stitch_jax.data.dataset import Transitions
+from stitch_jax.data.transitions import Transitions
 from stitch_jax.data.io import save_npz
 from stitch_jax.diffusion.config import DiffusionConfig
 from stitch_jax.data.windows import gather_windows, window_starts

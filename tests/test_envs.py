@@ -11,7 +11,7 @@ from brax.envs.base import State
 
 from stitch_jax.envs import TASKS, TaskSpec, make_task
 from stitch_jax.envs import pendulum
-from stitch_jax.envs.mjx_tasks import IS_TERMINAL, brax_env
+from stitch_jax.envs.mjx_tasks import MJX_TASKS, brax_env
 
 
 def test_unknown_task_lists_known_names():
@@ -94,13 +94,13 @@ def test_is_terminal_known_observations():
     hop[:, 0] = [1.25, 0.7, 0.69, 1.25, 1.25, 1.25]
     hop[:, 1] = [0.0, 0.0, 0.0, 0.2, -0.19, 0.0]
     hop[5, 7] = np.nan
-    np.testing.assert_array_equal(IS_TERMINAL["hopper"](hop), [False, True, True, True, False, True])
+    np.testing.assert_array_equal(MJX_TASKS["hopper"].is_terminal(hop), [False, True, True, True, False, True])
     walk = np.zeros((5, 17), np.float32)
     walk[:, 0] = [1.25, 0.8, 2.0, 1.99, 1.25]
     walk[:, 1] = [0.0, 0.0, 0.0, -0.99, 1.0]
-    np.testing.assert_array_equal(IS_TERMINAL["walker2d"](walk), [False, True, True, False, True])
-    assert IS_TERMINAL["halfcheetah"](np.zeros((2, 3, 17))).shape == (2, 3)
-    assert IS_TERMINAL["hopper"](np.zeros((2, 3, 11))).shape == (2, 3)
+    np.testing.assert_array_equal(MJX_TASKS["walker2d"].is_terminal(walk), [False, True, True, False, True])
+    assert MJX_TASKS["halfcheetah"].is_terminal(np.zeros((2, 3, 17))).shape == (2, 3)
+    assert MJX_TASKS["hopper"].is_terminal(np.zeros((2, 3, 11))).shape == (2, 3)
 
 
 def _random_states(key, n, nq, nv, z_edges, angle_edges):
@@ -139,7 +139,7 @@ def test_is_terminal_agrees_with_brax_done(name, z_edges, angle_edges):
         return out.obs, out.done
 
     obs, done = jax.jit(jax.vmap(done_and_obs))(q, qd, z)
-    predicted = IS_TERMINAL[name](obs)
+    predicted = MJX_TASKS[name].is_terminal(obs)
     np.testing.assert_array_equal(predicted, np.asarray(done) > 0)
     if name == "halfcheetah":
         assert not predicted.any()

@@ -23,7 +23,7 @@ def test_public_names_resolve_to_callables(package):
 
 
 def test_function_named_like_its_module_stays_the_function():
-    import stitch_jax.diffusion.stitch  # noqa: F401  (importing the submodule must not shadow the function)
+    import stitch_jax.diffusion.stitching  # noqa: F401  (the module has its own name: no shadowing)
     from stitch_jax.diffusion import stitch
 
     assert callable(stitch) and not isinstance(stitch, types.ModuleType)

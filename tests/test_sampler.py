@@ -17,7 +17,7 @@ from stitch_jax.data.normalize import Normalizer
 from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.sampler import sample_chunk
 from stitch_jax.diffusion.schedule import cosine_schedule
-from stitch_jax.diffusion.stitch import Rollouts, discounted_returns, num_chunks, stitch
+from stitch_jax.diffusion.stitching import Rollouts, discounted_returns, num_chunks, stitch
 
 S, A = 2, 1
 MU0 = np.array([0.5, -0.3, 0.2], np.float32)  # normalised data mean per column

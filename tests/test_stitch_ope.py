@@ -14,7 +14,7 @@ import pytest
 from scipy.stats import norm
 from test_sampler import NORM, S, exact_moments, make_diffusion
 
-from stitch_jax.data.dataset import Transitions
+from stitch_jax.data.transitions import Transitions
 from stitch_jax.data.normalize import Normalizer
 from stitch_jax.diffusion.config import DiffusionConfig
 from stitch_jax.diffusion.guidance import GuidanceConfig

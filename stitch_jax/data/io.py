@@ -7,7 +7,7 @@ import tempfile
 import h5py
 import numpy as np
 
-from stitch_jax.data.dataset import FIELDS, Transitions
+from stitch_jax.data.transitions import FIELDS, Transitions
 
 
 def save_npz(path, transitions: Transitions) -> None:

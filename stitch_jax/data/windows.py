@@ -3,7 +3,8 @@
 import jax.numpy as jnp
 import numpy as np
 
-from stitch_jax.data.dataset import Transitions
+from stitch_jax.checks import positive_int
+from stitch_jax.data.transitions import Transitions
 
 
 def window_starts(transitions: Transitions, T: int, stride: int = 1) -> np.ndarray:
@@ -12,10 +13,7 @@ def window_starts(transitions: Transitions, T: int, stride: int = 1) -> np.ndarr
     Windows may end on an episode's last (flagged) transition: unlike the reference, which drops every window
     touching an episode end, terminal transitions are part of training. Episodes shorter than `T` add nothing.
     """
-    if int(T) != T or T < 1:
-        raise ValueError(f"window length T must be a positive integer, got {T!r}")
-    if int(stride) != stride or stride < 1:
-        raise ValueError(f"window stride must be a positive integer, got {stride!r}")
+    T, stride = positive_int(T, "window length T"), positive_int(stride, "window stride")
     starts, ends = transitions.episode_starts(), transitions.episode_ends()
     per_episode = [np.arange(s, e - T + 1, stride) for s, e in zip(starts, ends) if e - s >= T]
     if not per_episode:

@@ -11,8 +11,5 @@ __getattr__, __dir__ = lazy_namespace(__name__, {
     "load_trained_diffusion": "train",
     "GuidanceConfig": "guidance",
     "sample_chunk": "sampler",
-    "Rollouts": "stitch",
+    "stitch": "stitching", "Rollouts": "stitching",
 })
-
-# The submodule `stitch` shares the function's name: import it eagerly so the package attribute is the function.
-from stitch_jax.diffusion.stitch import stitch  # noqa: E402

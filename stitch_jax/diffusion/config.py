@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from stitch_jax.checks import check_int
 from stitch_jax.diffusion.unet import CONV_IMPLS, validate_unet_args
 
 LR_SCHEDULES = ("constant", "cosine", "half_cosine")
@@ -112,8 +113,7 @@ class DiffusionConfig:
 
 
 def _check_int(name, value, minimum):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"DiffusionConfig.{name} must be an int >= {minimum}, got {value!r}")
+    check_int(value, f"DiffusionConfig.{name}", minimum=minimum)
 
 
 def _check_float(name, value, positive=False):

@@ -7,6 +7,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from stitch_jax.checks import positive_int
+
 
 @flax.struct.dataclass
 class Schedule:
@@ -36,8 +38,7 @@ def cosine_schedule(D: int, s: float = 0.008) -> Schedule:
     computed in float64 from those betas and stored as float32 jnp arrays. The posterior log variance is clipped
     at 1e-20.
     """
-    if isinstance(D, bool) or not isinstance(D, (int, np.integer)) or D < 1:
-        raise ValueError(f"cosine_schedule: D must be a positive int, got {D!r}")
+    D = positive_int(D, "cosine_schedule: D")
     if not (isinstance(s, (int, float)) and math.isfinite(s) and s >= 0):
         raise ValueError(f"cosine_schedule: s must be a finite float >= 0, got {s!r}")
     i = np.arange(D + 1, dtype=np.float64)

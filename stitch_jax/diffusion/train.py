@@ -25,7 +25,7 @@ from jax import lax
 from tqdm.auto import tqdm
 
 from stitch_jax import checkpoint
-from stitch_jax.data.dataset import Transitions
+from stitch_jax.data.transitions import Transitions
 from stitch_jax.data.normalize import Normalizer
 from stitch_jax.data.windows import gather_windows, window_starts
 from stitch_jax.diffusion.config import EXECUTION_FIELDS, DiffusionConfig

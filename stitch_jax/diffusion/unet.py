@@ -24,6 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from stitch_jax.checks import positive_int
+
 CONV_IMPLS = ("einsum", "lax")
 GROUPS = 8
 
@@ -82,10 +84,11 @@ def init_params(model, key, batch: int = 1):
 
 
 def sinusoidal_embedding(t, dim):
-    """`t [B]` (diffusion step, used unscaled) -> `[B, dim]` = [sin(t f_k), cos(t f_k)], f_k = 1e4^(-k/(dim/2-1))."""
+    """`t [...]` (diffusion step, used unscaled) -> `[..., dim]` = [sin(t f_k), cos(t f_k)],
+    f_k = 1e4^(-k/max(dim/2-1, 1)). Shared by the U-Net and the diffusion policy's action denoiser."""
     half = dim // 2
-    freqs = jnp.exp(-math.log(10000.0) * jnp.arange(half, dtype=jnp.float32) / (half - 1))
-    angles = t.astype(jnp.float32)[:, None] * freqs[None, :]
+    freqs = jnp.exp(-math.log(10000.0) * jnp.arange(half, dtype=jnp.float32) / max(half - 1, 1))
+    angles = jnp.asarray(t, jnp.float32)[..., None] * freqs
     return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
 
 
@@ -337,8 +340,7 @@ def validate_unet_args(horizon, transition_dim, dim, dim_mults, kernel_size, con
     """Raise ValueError naming the first invalid U-Net argument."""
     for name, value in (("horizon", horizon), ("transition_dim", transition_dim), ("dim", dim),
                         ("kernel_size", kernel_size)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-            raise ValueError(f"TemporalUNet: {name} must be a positive int, got {value!r}")
+        positive_int(value, f"TemporalUNet: {name}")
     if not isinstance(dim_mults, tuple) or not dim_mults or any(
             isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 1 for m in dim_mults):
         raise ValueError(f"TemporalUNet: dim_mults must be a non-empty tuple of positive ints, got {dim_mults!r}")

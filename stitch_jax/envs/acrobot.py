@@ -18,7 +18,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from stitch_jax.envs.registry import TaskSpec
+from stitch_jax.envs.spec import TaskSpec
 
 GRAVITY = 9.8
 LINK_MASS_1 = 1.0

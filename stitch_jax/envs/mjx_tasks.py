@@ -16,15 +16,17 @@ place of the rootz joint value) and `obs[1]` = torso angle `q[2]`. Termination (
 Actions in [-1, 1]^A are passed to brax unchanged (MJX clamps ctrl to the actuators' ctrlrange; the control
 cost uses the raw action). The reward depends on the x-displacement over the step, which the observation does
 not contain, so `true_reward` is None. Horizon 768, gamma 0.99, dataset episodes of at most 1000 steps.
+
+`MJX_TASKS` is the one table of these tasks: adding one is an `MJXTask` entry (plus its termination test).
 """
+
+import dataclasses
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
 
-from stitch_jax.envs.registry import TaskSpec
-
-ENV_NAMES = {"hopper": "hopper", "walker2d": "walker2d", "halfcheetah": "halfcheetah"}
-ENV_KWARGS = {"hopper": {"healthy_state_range": (-float("inf"), float("inf"))}, "walker2d": {}, "halfcheetah": {}}
+from stitch_jax.envs.spec import TaskSpec
 
 
 def hopper_is_terminal(obs):
@@ -44,8 +46,25 @@ def halfcheetah_is_terminal(obs):
     return jnp.zeros(jnp.shape(obs)[:-1], bool)
 
 
-IS_TERMINAL = {"hopper": hopper_is_terminal, "walker2d": walker2d_is_terminal,
-               "halfcheetah": halfcheetah_is_terminal}
+@dataclasses.dataclass(frozen=True)
+class MJXTask:
+    """One table entry: brax environment `brax_name` built with `brax_kwargs` on backend 'mjx', its termination
+    predicate on observations, evaluation `horizon`, discount `gamma` and dataset episode limit."""
+
+    brax_name: str
+    is_terminal: Callable
+    brax_kwargs: tuple = ()
+    horizon: int = 768
+    gamma: float = 0.99
+    max_episode_steps: int = 1000
+
+
+MJX_TASKS = {
+    "hopper": MJXTask("hopper", hopper_is_terminal,
+                      brax_kwargs=(("healthy_state_range", (-float("inf"), float("inf"))),)),
+    "walker2d": MJXTask("walker2d", walker2d_is_terminal),
+    "halfcheetah": MJXTask("halfcheetah", halfcheetah_is_terminal),
+}
 
 
 def _strong(tree):
@@ -55,16 +74,18 @@ def _strong(tree):
 
 def brax_env(name: str):
     """A fresh brax environment for task `name`, backend 'mjx', with the kwargs documented above."""
-    if name not in ENV_NAMES:
-        raise ValueError(f"unknown MJX task {name!r}; known: {', '.join(ENV_NAMES)}")
+    if name not in MJX_TASKS:
+        raise ValueError(f"unknown MJX task {name!r}; known: {', '.join(MJX_TASKS)}")
     from brax import envs
 
-    return envs.get_environment(ENV_NAMES[name], backend="mjx", **ENV_KWARGS[name])
+    entry = MJX_TASKS[name]
+    return envs.get_environment(entry.brax_name, backend="mjx", **dict(entry.brax_kwargs))
 
 
 def make_mjx_task(name: str) -> TaskSpec:
-    """TaskSpec for brax `name` (hopper 11/3, walker2d 17/6, halfcheetah 17/6) on backend 'mjx'."""
+    """TaskSpec of the `MJX_TASKS` entry `name` (hopper 11/3, walker2d 17/6, halfcheetah 17/6) on backend 'mjx'."""
     env = brax_env(name)
+    entry = MJX_TASKS[name]
 
     def reset(key):
         return _strong(env.reset(key))
@@ -73,6 +94,6 @@ def make_mjx_task(name: str) -> TaskSpec:
         return _strong(env.step(state, action))
 
     obs_dim = jax.eval_shape(reset, jax.random.PRNGKey(0)).obs.shape[-1]
-    return TaskSpec(name=name, obs_dim=int(obs_dim), act_dim=int(env.action_size), horizon=768,
-                    gamma=0.99, max_episode_steps=1000, reset=reset, step=step, is_terminal=IS_TERMINAL[name],
-                    true_reward=None)
+    return TaskSpec(name=name, obs_dim=int(obs_dim), act_dim=int(env.action_size), horizon=entry.horizon,
+                    gamma=entry.gamma, max_episode_steps=entry.max_episode_steps, reset=reset, step=step,
+                    is_terminal=entry.is_terminal, true_reward=None)

@@ -15,7 +15,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from stitch_jax.envs.registry import TaskSpec
+from stitch_jax.envs.spec import TaskSpec
 
 GRAVITY = 10.0
 MASS = 1.0

@@ -1,47 +1,15 @@
-"""Batched on-policy rollouts: discounted returns of P stacked policies x n rollouts in one jitted scan."""
+"""Batched on-policy rollouts of P stacked policies x n rollouts in one jitted scan: discounted returns (the
+oracle) and, for a few rollouts, the trajectories themselves."""
 
 import functools
-import operator
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from stitch_jax.envs.registry import TaskSpec
-
-
-def _leading_size(params) -> int:
-    leaves = jax.tree_util.tree_leaves(params)
-    if not leaves:
-        raise ValueError("params has no array leaves")
-    sizes = {jnp.shape(leaf)[0] if jnp.ndim(leaf) else None for leaf in leaves}
-    if None in sizes or len(sizes) != 1:
-        raise ValueError(f"params must stack P policies on a leading axis shared by every leaf; got leading sizes "
-                         f"{sorted(str(s) for s in sizes)}")
-    (size,) = sizes
-    if size < 1:
-        raise ValueError("params must hold at least one policy (leading axis P >= 1)")
-    return int(size)
-
-
-def check_policy(task: TaskSpec, policy) -> None:
-    """Raise TypeError / ValueError when `task` is not a TaskSpec or `policy`'s dims differ from the task's."""
-    if not isinstance(task, TaskSpec):
-        raise TypeError(f"task must be a TaskSpec (see make_task), got {type(task).__name__}")
-    if (policy.obs_dim, policy.act_dim) != (task.obs_dim, task.act_dim):
-        raise ValueError(f"policy has obs_dim={policy.obs_dim}, act_dim={policy.act_dim} but task {task.name!r} has "
-                         f"obs_dim={task.obs_dim}, act_dim={task.act_dim}")
-
-
-def positive_int(value, what: str) -> int:
-    """`value` as an int >= 1 (TypeError for non-integers, ValueError below 1)."""
-    try:
-        value = operator.index(value)
-    except TypeError:
-        raise TypeError(f"{what} must be an int, got {type(value).__name__}") from None
-    if value < 1:
-        raise ValueError(f"{what} must be >= 1, got {value}")
-    return value
+from stitch_jax.checks import leading_size, positive_int
+from stitch_jax.envs.acting import unroll
+from stitch_jax.envs.spec import TaskSpec, check_policy
 
 
 def rollout_keys(key, n_policies: int, n_rollouts: int, horizon: int):
@@ -58,27 +26,49 @@ def rollout_keys(key, n_policies: int, n_rollouts: int, horizon: int):
             step_keys.reshape(shape + (horizon,) + step_keys.shape[2:]))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
-def _returns(task, policy, horizon, n_rollouts, params, key, gamma):
-    """Envs run as one flat batch of P*n (one vmap: cheaper to compile); the policy is vmapped P x n."""
+def _policy_steps(task, policy, horizon, n_rollouts, params, key, record):
+    """`envs.acting.unroll` of P*n envs (one flat batch: one vmap, cheaper to compile; the policy vmapped P x n)
+    over H steps without reset -> `record(step)` stacked `[H, P*n, ...]`."""
     n_policies = jax.tree_util.tree_leaves(params)[0].shape[0]
     n_envs = n_policies * n_rollouts
     reset_keys, step_keys = rollout_keys(key, n_policies, n_rollouts, horizon)
     states = jax.vmap(task.reset)(reset_keys.reshape((n_envs,) + reset_keys.shape[2:]))
     sample = jax.vmap(jax.vmap(policy.sample, in_axes=(None, 0, 0)), in_axes=(0, 0, 0))
 
-    def body(carry, keys):
-        state, alive, ret, discount = carry
-        obs = state.obs.reshape(n_policies, n_rollouts, -1)
-        actions = sample(params, obs, keys).reshape(n_envs, -1)
-        nxt = jax.vmap(task.step)(state, actions)
-        ret = ret + jnp.where(alive, discount * nxt.reward, 0.0)
-        alive = alive & ~(jnp.asarray(nxt.done) > 0)
-        return (nxt, alive, ret, discount * gamma), None
+    def act(obs, keys):
+        return sample(params, obs.reshape(n_policies, n_rollouts, -1), keys).reshape(n_envs, -1), None
 
-    init = (states, jnp.ones((n_envs,), bool), jnp.zeros((n_envs,), jnp.float32), jnp.float32(1.0))
-    (_, _, ret, _), _ = jax.lax.scan(body, init, jnp.moveaxis(step_keys, 2, 0))
-    return ret.reshape(n_policies, n_rollouts)
+    _, steps = unroll(task, act, states, jnp.zeros((n_envs,), jnp.int32), jnp.moveaxis(step_keys, 2, 0),
+                      record=record)
+    return steps
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _returns(task, policy, horizon, n_rollouts, params, key, gamma):
+    steps = _policy_steps(task, policy, horizon, n_rollouts, params, key,
+                          lambda step: (step.reward, step.terminal))
+
+    def accumulate(carry, step):
+        alive, ret, discount = carry
+        reward, terminal = step
+        ret = ret + jnp.where(alive, discount * reward, 0.0)
+        return (alive & ~terminal, ret, discount * gamma), None
+
+    n_envs = steps[0].shape[1]
+    init = (jnp.ones((n_envs,), bool), jnp.zeros((n_envs,), jnp.float32), jnp.float32(1.0))
+    (_, ret, _), _ = jax.lax.scan(accumulate, init, steps)
+    return ret.reshape(-1, n_rollouts)
+
+
+def _check_arguments(task, policy, params, n_rollouts, horizon) -> tuple[int, int]:
+    """Validated (n_rollouts, horizon) of a `rollout_returns` / `rollout_trajectories` call."""
+    check_policy(task, policy)
+    n_rollouts = positive_int(n_rollouts, "n_rollouts")
+    horizon = positive_int(task.horizon if horizon is None else horizon, "horizon")
+    n_policies = leading_size(params)
+    if hasattr(policy, "validate_params"):
+        policy.validate_params(params, leading=(n_policies,))
+    return n_rollouts, horizon
 
 
 def rollout_returns(task: TaskSpec, policy, params, key, n_rollouts: int, horizon: int | None = None,
@@ -89,15 +79,10 @@ def rollout_returns(task: TaskSpec, policy, params, key, n_rollouts: int, horizo
     a terminal state counts, nothing after it. `horizon` (static, H) and `gamma` (traced) default to the task's.
     One jitted program per (task, policy, H, n_rollouts, param shapes), reused across calls. Keys: `rollout_keys`.
     """
-    check_policy(task, policy)
-    n_rollouts = positive_int(n_rollouts, "n_rollouts")
-    horizon = positive_int(task.horizon if horizon is None else horizon, "horizon")
+    n_rollouts, horizon = _check_arguments(task, policy, params, n_rollouts, horizon)
     gamma = float(task.gamma if gamma is None else gamma)
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"gamma must be in (0, 1], got {gamma}")
-    n_policies = _leading_size(params)
-    if hasattr(policy, "validate_params"):
-        policy.validate_params(params, leading=(n_policies,))
     return _returns(task, policy, horizon, n_rollouts, params, key, jnp.float32(gamma))
 
 
@@ -113,24 +98,13 @@ class Trajectories(NamedTuple):
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
 def _record(task, policy, horizon, n_rollouts, params, key):
-    """`rollout_trajectories` as one flat batch of P*n envs scanned over H steps (rows stacked [H, P*n, ...])."""
-    n_policies = jax.tree_util.tree_leaves(params)[0].shape[0]
-    n_envs = n_policies * n_rollouts
-    reset_keys, step_keys = rollout_keys(key, n_policies, n_rollouts, horizon)
-    states = jax.vmap(task.reset)(reset_keys.reshape((n_envs,) + reset_keys.shape[2:]))
-    sample = jax.vmap(jax.vmap(policy.sample, in_axes=(None, 0, 0)), in_axes=(0, 0, 0))
-
-    def body(carry, keys):
-        state, alive = carry
-        obs = state.obs.reshape(n_policies, n_rollouts, -1)
-        actions = sample(params, obs, keys).reshape(n_envs, -1)
-        nxt = jax.vmap(task.step)(state, actions)
-        row = (state.obs, actions, nxt.reward, alive)
-        return (nxt, alive & ~(jnp.asarray(nxt.done) > 0)), row
-
-    _, rows = jax.lax.scan(body, (states, jnp.ones((n_envs,), bool)), jnp.moveaxis(step_keys, 2, 0))
-    shape = (n_policies, n_rollouts, horizon)
-    return Trajectories(*(jnp.moveaxis(x, 0, 1).reshape(shape + x.shape[2:]) for x in rows))
+    """`rollout_trajectories` from the rows `[H, P*n, ...]` of `_policy_steps`."""
+    obs, actions, rewards, terminal = _policy_steps(task, policy, horizon, n_rollouts, params, key,
+                                                    lambda step: (step.obs, step.action, step.reward, step.terminal))
+    before = jnp.concatenate([jnp.zeros_like(terminal[:1]), terminal[:-1]], axis=0)
+    alive = jnp.cumsum(before, axis=0) == 0
+    shape = (-1, n_rollouts, horizon)
+    return Trajectories(*(jnp.moveaxis(x, 0, 1).reshape(shape + x.shape[2:]) for x in (obs, actions, rewards, alive)))
 
 
 def rollout_trajectories(task: TaskSpec, policy, params, key, n_rollouts: int,
@@ -141,10 +115,5 @@ def rollout_trajectories(task: TaskSpec, policy, params, key, n_rollouts: int,
     `sum_t gamma^t * rewards * alive` equals `rollout_returns(...)`. Stores `[P, n, H, ...]`: meant for a few
     rollouts (figures, checks), not for the oracle itself.
     """
-    check_policy(task, policy)
-    n_rollouts = positive_int(n_rollouts, "n_rollouts")
-    horizon = positive_int(task.horizon if horizon is None else horizon, "horizon")
-    n_policies = _leading_size(params)
-    if hasattr(policy, "validate_params"):
-        policy.validate_params(params, leading=(n_policies,))
+    n_rollouts, horizon = _check_arguments(task, policy, params, n_rollouts, horizon)
     return _record(task, policy, horizon, n_rollouts, params, key)

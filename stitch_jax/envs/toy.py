@@ -22,7 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stitch_jax.data.dataset import Transitions
+from stitch_jax.checks import positive_int
+from stitch_jax.data.transitions import Transitions
 
 K = 0.05
 """Step length."""
@@ -192,8 +193,7 @@ def rollout(policy, params, starts, key, length: int = EPISODE_LENGTH, noise_std
     starts = jnp.asarray(starts, jnp.float32)
     if starts.ndim != 2 or starts.shape[-1] != OBS_DIM:
         raise ValueError(f"rollout starts must have shape [N, {OBS_DIM}], got {starts.shape}")
-    if int(length) != length or length < 1:
-        raise ValueError(f"rollout length must be a positive integer, got {length!r}")
+    length = positive_int(length, "rollout length")
     if not math.isfinite(noise_std) or noise_std < 0:
         raise ValueError(f"noise_std must be finite and >= 0, got {noise_std!r}")
     obs, act, nxt = (np.asarray(x) for x in _rollout_arrays(policy, params, starts, key, int(length),
@@ -207,9 +207,7 @@ def rollout(policy, params, starts, key, length: int = EPISODE_LENGTH, noise_std
 
 
 def _check_count(n_rollouts):
-    if int(n_rollouts) != n_rollouts or n_rollouts < 1:
-        raise ValueError(f"n_rollouts must be a positive integer, got {n_rollouts!r}")
-    return int(n_rollouts)
+    return positive_int(n_rollouts, "n_rollouts")
 
 
 def stitching_dataset(key, n_rollouts: int = 10_000, length: int = EPISODE_LENGTH,

@@ -3,7 +3,7 @@
 For each target policy and trial, `n_samples` initial states are drawn (the task's reset distribution when a
 task is given, else the dataset's episode-start states), `stitch` generates rollouts of T_gen rows guided by the
 target policy's score (and, with negative guidance, against the behavior policy's score), and the value is the
-mean over samples of Σ_{t<T_gen} γᵗ r̂(s_t, a_t) over alive rows (`stitch_jax.diffusion.stitch` defines alive;
+mean over samples of Σ_{t<T_gen} γᵗ r̂(s_t, a_t) over alive rows (`stitch_jax.diffusion.stitching` defines alive;
 `returns="reference"` reproduces the official code's sum, which drops the transition into termination and the
 last step).
 
@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from stitch_jax.diffusion.guidance import GuidanceConfig
-from stitch_jax.diffusion.stitch import Rollouts, discounted_returns, stitch
+from stitch_jax.diffusion.stitching import Rollouts, discounted_returns, stitch
 from stitch_jax.estimators.base import BatchedEstimator
 from stitch_jax.keys import as_prng_key
 from stitch_jax.policies.scores import MODES, score

@@ -204,7 +204,7 @@ def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = Tru
     """Train, select, evaluate and write `out_root/<recipe.task>/`; returns the loaded `Suite` (see module doc)."""
     from stitch_jax import checkpoint
     from stitch_jax.data.normalize import Normalizer
-    from stitch_jax.envs.dataset import make_dataset
+    from stitch_jax.envs.collect import make_dataset
     from stitch_jax.envs.registry import make_task
     from stitch_jax.envs.rollout import rollout_returns
     from stitch_jax.policies.ppo import TrainingInterrupted, train_ppo

@@ -40,7 +40,7 @@ class Suite:
     def dataset(self, n_transitions: int | None = None, key=None):
         """The behavior dataset (Transitions), regenerated from the recipe: default size and the dataset stream of
         the recipe seed; the same arguments give the same data."""
-        from stitch_jax.envs.dataset import make_dataset
+        from stitch_jax.envs.collect import make_dataset
 
         n = int(n_transitions or self.recipe["dataset_transitions"])
         key = stream_key(self.recipe["seed"], "dataset") if key is None else key

@@ -23,6 +23,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from stitch_jax.checks import positive_int
 from stitch_jax.diffusion.guidance import GuidanceConfig, Score
 from stitch_jax.diffusion.sampler import sample_chunk
 
@@ -51,8 +52,7 @@ def stitch(diffusion, init_states, key, T_gen: int, target_score: Score | None, 
     T = diffusion.config.horizon
     if T < 2:
         raise ValueError(f"stitching needs a window horizon T >= 2, got {T}")
-    if not isinstance(T_gen, int) or T_gen < 1:
-        raise ValueError(f"T_gen must be a positive int, got {T_gen!r}")
+    T_gen = positive_int(T_gen, "T_gen")
     init_states = jnp.asarray(init_states)
     if init_states.ndim != 2 or init_states.shape[-1] != S:
         raise ValueError(f"init_states must have shape [N, {S}] (obs_dim of the diffusion model), "

@@ -7,9 +7,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stitch_jax.data.dataset import Transitions
-from stitch_jax.envs.registry import TaskSpec
-from stitch_jax.envs.rollout import check_policy, positive_int
+from stitch_jax.checks import positive_int
+from stitch_jax.data.transitions import Transitions
+from stitch_jax.envs.acting import unroll
+from stitch_jax.envs.spec import TaskSpec, check_policy
 
 MAX_ENVS = 1024
 
@@ -26,25 +27,17 @@ def _collect(task, policy, n_envs, n_steps, params, key):
     k_reset, k_run = jax.random.split(key)
     states = jax.vmap(task.reset)(jax.random.split(k_reset, n_envs))
 
-    def select(end, fresh, old):
-        return jax.tree_util.tree_map(
-            lambda f, o: jnp.where(end.reshape(end.shape + (1,) * (f.ndim - 1)), f, o), fresh, old)
+    def act(obs, step_key):
+        return policy.sample(params, obs, jax.random.split(step_key)[0]), None
 
-    def body(carry, step_key):
-        states, t = carry
-        k_act, k_reset = jax.random.split(step_key)
-        actions = policy.sample(params, states.obs, k_act)
-        nxt = jax.vmap(task.step)(states, actions)
-        terminal = jnp.asarray(nxt.done) > 0
-        t = t + 1
-        timeout = (t >= task.max_episode_steps) & ~terminal
-        end = terminal | timeout
-        fresh = jax.vmap(task.reset)(jax.random.split(k_reset, n_envs))
-        row = (states.obs, actions, nxt.reward, nxt.obs, terminal, timeout)
-        return (select(end, fresh, nxt), jnp.where(end, 0, t)), row
+    def reset(step_key):
+        return jax.vmap(task.reset)(jax.random.split(jax.random.split(step_key)[1], n_envs))
 
-    init = (states, jnp.zeros((n_envs,), jnp.int32))
-    _, rows = jax.lax.scan(body, init, jax.random.split(k_run, n_steps))
+    def row(step):
+        return (step.obs, step.action, step.reward, step.next_obs, step.terminal, step.truncated)
+
+    _, rows = unroll(task, act, states, jnp.zeros((n_envs,), jnp.int32), jax.random.split(k_run, n_steps),
+                     episode_length=task.max_episode_steps, reset=reset, record=row)
     return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), rows)
 
 
