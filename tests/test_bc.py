@@ -7,7 +7,8 @@ import pytest
 
 from stitch_jax.data import Transitions
 from stitch_jax.policies import fit_behavior_cloning
-from stitch_jax.policies.bc import fit_minibatch, fold_input_normalization, obs_actions
+from stitch_jax.policies.base import fold_input_normalization
+from stitch_jax.policies.bc import fit_minibatch, obs_actions
 
 N = 4096
 W = np.array([[0.8, -0.3], [0.1, 0.2], [-1.0, 2.0]], np.float32)

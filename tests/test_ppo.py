@@ -7,7 +7,8 @@ import pytest
 
 from stitch_jax.envs import make_task, rollout_returns
 from stitch_jax.policies import GaussianPolicy, PPOConfig, train_ppo
-from stitch_jax.policies.ppo import ObsStats, _gae, fold_obs_normalizer
+from stitch_jax.policies.base import fold_input_normalization
+from stitch_jax.policies.ppo import ObsStats, _gae
 
 SHORT = PPOConfig(total_steps=64 * 16 * 64, num_envs=16, unroll_length=64, num_epochs=8, num_minibatches=2,
                   hidden=(64, 64), value_hidden=(64, 64), learning_rate=2e-3, gamma=0.95, reward_scale=0.1,
@@ -46,13 +47,13 @@ def test_obs_stats_match_numpy_over_batches():
     assert float(stats.count) == 31
 
 
-def test_fold_obs_normalizer_is_exact():
+def test_folding_stacked_first_layers_is_exact():
     policy = GaussianPolicy(3, 2, hidden=(8, 8), activation="tanh")
     params = policy.init_stack(jax.random.PRNGKey(0), 2)
     mean = jnp.array([[1.0, -2.0, 0.5], [0.0, 3.0, -1.0]])
     std = jnp.array([[2.0, 0.5, 1.5], [1.0, 4.0, 0.25]])
     obs = jax.random.normal(jax.random.PRNGKey(1), (5, 3)) * 3.0
-    folded = fold_obs_normalizer(params, mean, std)
+    folded = {**params, "hidden_0": fold_input_normalization(params["hidden_0"], mean, std)}
     for p in range(2):
         one = jax.tree.map(lambda a: a[p], params)
         want = policy.apply(one, (obs - mean[p]) / std[p])

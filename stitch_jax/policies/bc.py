@@ -1,7 +1,7 @@
 """Behavior cloning: maximum-likelihood Gaussian / tanh-Gaussian fit of an unknown logging policy.
 
-Also holds the small pieces shared with `diffusion_policy.py`: reading (obs, act) from data, an optax
-minibatch trainer that runs as jitted `lax.scan` segments, and folding input normalisation into a first layer.
+Also holds the small pieces shared with `diffusion_policy.py`: reading (obs, act) from data and an optax
+minibatch trainer that runs as jitted `lax.scan` segments.
 """
 
 from __future__ import annotations
@@ -15,6 +15,8 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
+from stitch_jax.checks import positive_int
+from stitch_jax.policies.base import fold_input_normalization
 from stitch_jax.policies.gaussian import GaussianPolicy
 
 _SEGMENT = 500  # training steps per jitted scan call (one progress-bar tick)
@@ -40,12 +42,6 @@ def obs_actions(data) -> tuple[np.ndarray, np.ndarray]:
     return obs, act
 
 
-def fold_input_normalization(layer: dict, mean, std) -> dict:
-    """Dense layer acting on (x − mean)/std -> the equivalent layer acting on raw x. kernel [D,H], bias [H]."""
-    kernel = layer["kernel"] / std[:, None]
-    return {**layer, "kernel": kernel, "bias": layer["bias"] - (mean / std) @ layer["kernel"]}
-
-
 def fit_minibatch(
     loss_fn: Callable,
     params,
@@ -64,9 +60,7 @@ def fit_minibatch(
     Runs `steps` updates as jitted `lax.scan` segments of `_SEGMENT` steps (steps beyond `steps` in the last
     segment are masked out, so every segment has one compiled shape). Returns (params, losses [steps]).
     """
-    steps, batch_size = int(steps), int(batch_size)
-    if steps < 1 or batch_size < 1:
-        raise ValueError(f"steps and batch_size must be >= 1, got steps={steps}, batch_size={batch_size}")
+    steps, batch_size = positive_int(steps, "steps"), positive_int(batch_size, "batch_size")
     n = arrays[0].shape[0]
     optimizer = optax.adam(optax.cosine_decay_schedule(learning_rate, steps))
     segment = min(steps, _SEGMENT)

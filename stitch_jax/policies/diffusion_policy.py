@@ -16,35 +16,21 @@ Params: `{"params": <flax.linen denoiser params>, "x0_var": [D, A]}`; the policy
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stitch_jax.policies.bc import fit_minibatch, fold_input_normalization, obs_actions
-from stitch_jax.policies.gaussian import check_last_dim, check_param_shapes
+from stitch_jax.checks import check_last_dim, positive_int
+from stitch_jax.diffusion.schedule import cosine_schedule
+from stitch_jax.diffusion.unet import sinusoidal_embedding
+from stitch_jax.policies.base import StackedParams, fold_input_normalization, register_static
+from stitch_jax.policies.bc import fit_minibatch, obs_actions
 
 
 class NoDensityError(NotImplementedError, ValueError):
     """Raised by `log_prob` of policies without a tractable density (catchable as either base class)."""
-
-
-def cosine_alphas_cumprod(n_steps: int, s: float = 0.008) -> np.ndarray:
-    """ᾱ_k, k = 0..n_steps-1, of the cosine schedule (Nichol & Dhariwal) with betas clipped to [0, 0.999]."""
-    t = np.arange(n_steps + 1, dtype=np.float64) / n_steps
-    f = np.cos((t + s) / (1.0 + s) * math.pi / 2.0) ** 2
-    betas = np.clip(1.0 - f[1:] / f[:-1], 0.0, 0.999)
-    return np.cumprod(1.0 - betas)
-
-
-def sinusoidal_embedding(k: jax.Array, dim: int) -> jax.Array:
-    """Integer steps `[...]` -> `[..., dim]` (sin | cos of k at geometrically spaced frequencies)."""
-    half = dim // 2
-    freqs = jnp.exp(-math.log(10000.0) * jnp.arange(half, dtype=jnp.float32) / max(half - 1, 1))
-    angles = jnp.asarray(k, jnp.float32)[..., None] * freqs
-    return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
 
 
 class ActionDenoiser(nn.Module):
@@ -67,8 +53,9 @@ class ActionDenoiser(nn.Module):
         return nn.Dense(self.act_dim, name="out")(x)
 
 
+@register_static
 @dataclasses.dataclass(frozen=True)
-class DiffusionPolicy:
+class DiffusionPolicy(StackedParams):
     """DDPM policy over actions in [-1, 1]^A with `n_diffusion_steps` cosine-schedule steps (policy protocol)."""
 
     obs_dim: int
@@ -82,14 +69,11 @@ class DiffusionPolicy:
     def __post_init__(self):
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
         for name in ("obs_dim", "act_dim", "emb_dim", "n_diffusion_steps"):
-            value = int(getattr(self, name))
-            if value < 1:
-                raise ValueError(f"DiffusionPolicy.{name} must be >= 1, got {value}")
-            object.__setattr__(self, name, value)
+            object.__setattr__(self, name, positive_int(getattr(self, name), f"DiffusionPolicy.{name}"))
         if self.emb_dim % 2:
             raise ValueError(f"DiffusionPolicy.emb_dim must be even, got {self.emb_dim}")
-        if any(h < 1 for h in self.hidden):
-            raise ValueError(f"hidden widths must be >= 1, got {self.hidden}")
+        for h in self.hidden:
+            positive_int(h, f"DiffusionPolicy hidden width (of {self.hidden})")
 
     @property
     def model(self) -> ActionDenoiser:
@@ -98,7 +82,7 @@ class DiffusionPolicy:
     @property
     def alphas_cumprod(self) -> jax.Array:
         """ᾱ_k `[n_diffusion_steps]` float32."""
-        return jnp.asarray(cosine_alphas_cumprod(self.n_diffusion_steps), jnp.float32)
+        return cosine_schedule(self.n_diffusion_steps).alphas_cumprod
 
     # ------------------------------------------------------------------ parameters
     def init(self, key: jax.Array) -> dict:
@@ -106,17 +90,6 @@ class DiffusionPolicy:
         dummy = (jnp.zeros((1, self.act_dim)), jnp.zeros((1,), jnp.int32), jnp.zeros((1, self.obs_dim)))
         net = jax.jit(self.model.init)(key, *dummy)
         return {"params": net["params"], "x0_var": jnp.zeros((self.n_diffusion_steps, self.act_dim), jnp.float32)}
-
-    def init_stack(self, key: jax.Array, n: int) -> dict:
-        """`n` independently initialised policies stacked on a leading axis: every leaf is `[n, ...]`."""
-        if int(n) < 1:
-            raise ValueError(f"init_stack needs n >= 1, got {n}")
-        return jax.vmap(self.init)(jax.random.split(key, int(n)))
-
-    def validate_params(self, params, leading: tuple = ()) -> tuple[int, ...]:
-        """Check params match this policy (leading axes: ints or None = any). ValueError names the bad leaf."""
-        expected = jax.eval_shape(self.init, jax.random.PRNGKey(0))
-        return check_param_shapes(params, expected, leading, repr(self))
 
     # ------------------------------------------------------------------ denoiser and its uses
     def epsilon(self, params: dict, act_k, k, obs) -> jax.Array:
@@ -205,8 +178,6 @@ class DiffusionPolicy:
             "DiffusionPolicy has no tractable log-density log π(a|s); estimators that need densities "
             "(importance sampling, DR, ...) cannot use it. Its score is available via score(params, obs, act).")
 
-
-jax.tree_util.register_pytree_node(DiffusionPolicy, lambda p: ((), p), lambda p, _: p)
 
 
 def train_diffusion_policy(

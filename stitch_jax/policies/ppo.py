@@ -12,7 +12,7 @@ bonus is the pre-squash Gaussian entropy. The critic is a separate MLP. Episodes
 and not through terminations.
 
 Optional observation normalisation (running mean/std over all observations seen, without clipping) is folded
-exactly into the first layer of every saved policy (`fold_obs_normalizer`), so snapshots and the final params are
+exactly into the first layer of every saved policy (`policies.base.fold_input_normalization`), so snapshots and the final params are
 plain GaussianPolicy params evaluated on raw observations.
 """
 
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import pathlib
 import time
 from typing import Any, NamedTuple
@@ -33,10 +32,11 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from stitch_jax.policies.gaussian import GaussianPolicy
+from stitch_jax.checks import positive_int
+from stitch_jax.envs.acting import unroll
+from stitch_jax.policies.base import fold_input_normalization
+from stitch_jax.policies.gaussian import ACTIVATIONS, GaussianPolicy, gaussian_entropy, gaussian_log_density
 
-_ACTIVATIONS = {"tanh": jnp.tanh, "relu": jax.nn.relu, "elu": jax.nn.elu, "silu": jax.nn.silu}
-_LOG_2PI = math.log(2.0 * math.pi)
 OBS_STD_MIN = 1e-2
 """Floor of the running observation std (keeps folded first-layer weights bounded for near-constant dims)."""
 
@@ -74,18 +74,17 @@ class PPOConfig:
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
         object.__setattr__(self, "value_hidden", tuple(int(h) for h in self.value_hidden))
         for name in ("total_steps", "num_envs", "unroll_length", "num_epochs", "num_minibatches"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"PPOConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.episode_length is not None and int(self.episode_length) < 1:
-            raise ValueError(f"PPOConfig.episode_length must be >= 1 or None, got {self.episode_length}")
+            positive_int(getattr(self, name), f"PPOConfig.{name}")
+        if self.episode_length is not None:
+            positive_int(self.episode_length, "PPOConfig.episode_length (or None)")
         if (self.num_envs * self.unroll_length) % self.num_minibatches:
             raise ValueError(f"num_envs * unroll_length = {self.num_envs * self.unroll_length} is not divisible by "
                              f"num_minibatches = {self.num_minibatches}")
         if self.total_steps < self.steps_per_update:
             raise ValueError(f"total_steps = {self.total_steps} is less than one update "
                              f"(num_envs * unroll_length = {self.steps_per_update})")
-        if self.activation not in _ACTIVATIONS:
-            raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {self.activation!r}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
         if not 0.0 < self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
             raise ValueError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {self.gamma}, {self.gae_lambda}")
         for name in ("learning_rate", "clip_eps", "max_grad_norm", "reward_scale"):
@@ -141,7 +140,7 @@ class _ValueMLP(nn.Module):
     @nn.compact
     def __call__(self, x):
         for h in self.hidden:
-            x = _ACTIVATIONS[self.activation](nn.Dense(h)(x))
+            x = ACTIVATIONS[self.activation](nn.Dense(h)(x))
         return nn.Dense(1)(x)[..., 0]
 
 
@@ -172,22 +171,6 @@ class ObsStats:
         return jnp.maximum(jnp.sqrt(var), OBS_STD_MIN)
 
 
-def fold_obs_normalizer(params: dict, mean, std) -> dict:
-    """GaussianPolicy params acting on `(obs − mean) / std` -> equal params acting on raw obs.
-
-    First layer: W' = W / std[:, None], b' = b − (mean / std) @ W (exact up to float rounding). Works on stacked
-    params `[P, ...]` with `mean, std [P, S]` or `[S]`.
-    """
-    layer = params["hidden_0"]
-    kernel, bias = layer["kernel"], layer["bias"]
-    scale = jnp.broadcast_to(1.0 / std, kernel.shape[:-1])
-    shift = jnp.broadcast_to(mean, kernel.shape[:-1]) * scale
-    new = dict(params)
-    new["hidden_0"] = {"kernel": kernel * scale[..., None],
-                       "bias": bias - jnp.einsum("...s,...sh->...h", shift, kernel)}
-    return new
-
-
 @flax.struct.dataclass
 class _Runner:
     params: Any  # {"policy": GaussianPolicy params (on normalised obs), "value": critic params}
@@ -205,11 +188,6 @@ class _Batch(NamedTuple):
     logp: jax.Array  # [...]
     adv: jax.Array  # [...]
     target: jax.Array  # [...]
-
-
-def _gaussian_logp(u, mean, log_std):
-    z = (u - mean) * jnp.exp(-log_std)
-    return jnp.sum(-0.5 * z**2 - log_std - 0.5 * _LOG_2PI, axis=-1)
 
 
 def _gae(rewards, values, next_values, terminal, end, gamma, lam):
@@ -265,7 +243,8 @@ class _PPO:
         params = runner.params["policy"]
         if not self.config.normalize_observations:
             return params
-        return fold_obs_normalizer(params, runner.obs_stats.mean, runner.obs_stats.std)
+        return {**params, "hidden_0": fold_input_normalization(params["hidden_0"], runner.obs_stats.mean,
+                                                                 runner.obs_stats.std)}
 
     def _rollout(self, runner: _Runner, key):
         """`unroll_length` vectorised env steps -> (runner', per-step arrays `[T, N, ...]`)."""
@@ -274,36 +253,39 @@ class _PPO:
         fresh = jax.vmap(task.reset)(jax.random.split(k_reset, cfg.num_envs))
         pp, vp, stats = runner.params["policy"], runner.params["value"], runner.obs_stats
 
-        def step(carry, k):
-            env_state, t, ep_ret = carry
-            x = self._normalize(stats, env_state.obs)
+        def act(obs, k):
+            x = self._normalize(stats, obs)
             mean, log_std = self.policy.apply(pp, x)
             u = mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape, jnp.float32)
-            nxt = jax.vmap(task.step)(env_state, jnp.tanh(u))
-            reward = nxt.reward.astype(jnp.float32)
-            terminal = nxt.done.astype(jnp.float32) > 0.5
-            t1 = t + 1
-            end = terminal | (t1 >= self.episode_length)
-            ep_ret = ep_ret + reward
-            out = dict(x=x, u=u, logp=_gaussian_logp(u, mean, log_std), value=self.critic.apply(vp, x),
-                       reward=reward, terminal=terminal.astype(jnp.float32), end=end.astype(jnp.float32),
-                       next_obs=nxt.obs, finished=jnp.where(end, ep_ret, 0.0))
-            reset_to = jax.tree.map(lambda a, b: jnp.where(end.reshape(end.shape + (1,) * (a.ndim - 1)), a, b),
-                                    fresh, nxt)
-            return (reset_to, jnp.where(end, 0, t1), jnp.where(end, 0.0, ep_ret)), out
+            return jnp.tanh(u), dict(x=x, u=u, logp=gaussian_log_density(u, mean, log_std),
+                                     value=self.critic.apply(vp, x))
 
-        (env_state, t, ep_ret), traj = jax.lax.scan(
-            step, (runner.env_state, runner.t, runner.ep_return), jax.random.split(k_steps, cfg.unroll_length))
+        def record(step):
+            end = step.terminal | step.truncated
+            return dict(**step.extras, reward=step.reward.astype(jnp.float32),
+                        terminal=step.terminal.astype(jnp.float32), end=end.astype(jnp.float32),
+                        next_obs=step.next_obs)
+
+        (env_state, t), traj = unroll(task, act, runner.env_state, runner.t,
+                                      jax.random.split(k_steps, cfg.unroll_length),
+                                      episode_length=self.episode_length, reset=fresh, record=record)
+
+        def episode_returns(ep_ret, xs):
+            reward, end = xs
+            ep_ret = ep_ret + reward
+            return jnp.where(end, 0.0, ep_ret), jnp.where(end, ep_ret, 0.0)
+
+        ep_ret, traj["finished"] = jax.lax.scan(episode_returns, runner.ep_return, (traj["reward"], traj["end"] > 0))
         return runner.replace(env_state=env_state, t=t, ep_return=ep_ret), traj
 
     def _loss(self, params, batch: _Batch):
         cfg = self.config
         mean, log_std = self.policy.apply(params["policy"], batch.x)
-        ratio = jnp.exp(_gaussian_logp(batch.u, mean, log_std) - batch.logp)
+        ratio = jnp.exp(gaussian_log_density(batch.u, mean, log_std) - batch.logp)
         adv = (batch.adv - batch.adv.mean()) / (batch.adv.std() + 1e-8)
         pg_loss = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1.0 - cfg.clip_eps, 1.0 + cfg.clip_eps) * adv))
         v_loss = 0.5 * jnp.mean((self.critic.apply(params["value"], batch.x) - batch.target) ** 2)
-        entropy = jnp.mean(jnp.sum(log_std + 0.5 * (1.0 + _LOG_2PI), axis=-1))
+        entropy = jnp.mean(gaussian_entropy(log_std))
         return pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
 
     def update(self, runner: _Runner, _):
@@ -410,9 +392,7 @@ def train_ppo(task, config: PPOConfig, key, snapshot_every: int | None = None, p
     (`snapshots[-1]` = `params`), and a `PPOLog` of `[K]` arrays. `config.policy(task)` evaluates them.
     """
     n_updates = config.num_updates
-    snapshot_every = int(snapshot_every or max(1, n_updates // 20))
-    if snapshot_every < 1:
-        raise ValueError(f"snapshot_every must be >= 1, got {snapshot_every}")
+    snapshot_every = positive_int(snapshot_every or max(1, n_updates // 20), "snapshot_every")
     if max_updates is not None and not 1 <= int(max_updates) <= n_updates:
         raise ValueError(f"max_updates must be in [1, {n_updates}], got {max_updates}")
     n_run = n_updates if max_updates is None else int(max_updates)
