@@ -6,10 +6,11 @@ This is the only module that reads files named on a command line; each subcomman
 import argparse
 import dataclasses
 import json
-import pathlib
 import runpy
 import sys
 import time
+
+from stitch_jax import paths
 
 EXIT_RESUMABLE = 75
 """Exit status of `suite` when it stopped at `--stop-after` with its state saved (EX_TEMPFAIL: run again)."""
@@ -19,7 +20,8 @@ def _train(args) -> None:
     from stitch_jax.diffusion.train import train_from_config_file
     from stitch_jax.suites.load import load_suite
 
-    train_from_config_file(args.config, args.run_dir, task_data=lambda task: load_suite(task).dataset())
+    train_from_config_file(paths.resolve(args.config), args.run_dir,
+                           task_data=lambda task: load_suite(task).dataset())
 
 
 def add_suite_arguments(parser: argparse.ArgumentParser) -> None:
@@ -112,8 +114,8 @@ def eval_config_from_args(args) -> dict:
     """The eval config of `args.task` (or `--config`) with `--estimators`, `--trials` and `--set` applied."""
     from stitch_jax import runner
 
-    path = args.config or f"experiments/configs/eval/{args.task}.json"
-    config = runner.load_config(runner.resolve_path(path))
+    path = args.config or paths.EVAL_CONFIGS / f"{args.task}.json"
+    config = runner.load_config(paths.resolve(path))
     if config["task"] != args.task:
         raise SystemExit(f"{path} is the eval config of task {config['task']!r}, not --task {args.task!r}")
     if args.estimators is not None:
@@ -143,7 +145,7 @@ def _demo(args) -> None:
 
 
 def _toy_figures(args) -> None:
-    script = pathlib.Path(__file__).resolve().parent.parent / "experiments" / "toy_figures.py"
+    script = paths.TOY_FIGURES_SCRIPT
     if not script.exists():
         raise SystemExit(f"toy figure script not found at {script} (run from a source checkout)")
     sys.argv = [str(script)]
@@ -155,7 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     train = sub.add_parser("train", help="train a trajectory diffusion model from a JSON config")
-    train.add_argument("--config", required=True, help="path to experiments/configs/<name>.json")
+    train.add_argument("--config", required=True,
+                       help="experiments/configs/<name>.json (relative paths also resolve in the checkout)")
     train.add_argument("--run-dir", required=True, help="directory for checkpoints and logs")
     train.set_defaults(func=_train)
 

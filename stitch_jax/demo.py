@@ -4,7 +4,9 @@ The settings are `experiments/configs/eval/pendulum.json` (the same as `make eva
 `runs/demo` (started afresh unless resumed), and the results table and the figures' location are printed.
 """
 
-DEMO_CONFIG = "experiments/configs/eval/pendulum.json"
+from stitch_jax import paths
+
+DEMO_CONFIG = paths.EVAL_CONFIGS / "pendulum.json"
 
 
 def run_demo(out="runs/demo", *, overrides=(), resume: bool = False, progress: bool = True) -> dict:
@@ -15,7 +17,7 @@ def run_demo(out="runs/demo", *, overrides=(), resume: bool = False, progress: b
     """
     from stitch_jax import runner
 
-    config = runner.load_config(runner.resolve_path(DEMO_CONFIG))
+    config = runner.load_config(DEMO_CONFIG)
     for key, text in overrides:
         config = runner.apply_override(config, key, text)
     state = runner.run_evaluation(config, out, resume=resume, overwrite=True, progress=progress)

@@ -15,10 +15,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from tqdm.auto import tqdm
 
 from stitch_jax.data.transitions import Transitions
 from stitch_jax.data.normalize import Normalizer
+from stitch_jax.progress import Progress, ProgressArg
 
 
 class _MLP(nn.Module):
@@ -101,7 +101,7 @@ class RewardModel:
     def fit_with_history(cls, transitions: Transitions, key, *, n_members: int = 5,
                          hidden: tuple[int, ...] = (64, 64), learning_rate: float = 1e-3, batch_size: int = 256,
                          max_epochs: int = 200, steps_per_epoch: int | None = None, patience: int = 20,
-                         val_fraction: float = 0.1, bootstrap: bool = True, progress: bool = False,
+                         val_fraction: float = 0.1, bootstrap: bool = True, progress: ProgressArg = False,
                          ) -> tuple["RewardModel", FitHistory]:
         """Train the ensemble; returns `(model, history)`.
 
@@ -182,8 +182,10 @@ class RewardModel:
         best_val = np.full(n_members, np.inf)
         best_epoch = np.zeros(n_members, np.int64)
         train_hist, val_hist = [], []
-        for epoch in tqdm(range(max_epochs), desc="reward model", disable=not progress):
+        bar = Progress(progress, total=max_epochs, desc="reward model")
+        for epoch in range(max_epochs):
             params, opt_state, train_loss, val_loss = run_epoch(params, opt_state, jax.random.fold_in(key_train, epoch))
+            bar.update(1)
             train_loss, val_loss = np.asarray(train_loss), np.asarray(val_loss)
             if not (np.isfinite(train_loss).all() and np.isfinite(val_loss).all()):
                 raise ValueError(f"reward model training diverged at epoch {epoch}: train loss {train_loss}, "
@@ -196,6 +198,7 @@ class RewardModel:
             best_epoch = np.where(improved, epoch, best_epoch)
             if epoch - best_epoch.max() >= patience:
                 break
+        bar.close()
 
         model = cls(params=best_params, normalizer=normalizer, reward_mean=reward_mean, reward_std=reward_std,
                     obs_dim=transitions.obs_dim, act_dim=transitions.act_dim, hidden=hidden)

@@ -45,6 +45,8 @@ import zlib
 import jax
 import numpy as np
 
+from stitch_jax import paths
+
 ESTIMATOR_NAMES = ("stitch", "naive", "pdis", "wpdis", "fqe", "dr", "dre", "mbr", "pgd", "dwm")
 """Every estimator the runner knows, in table order; each resolves to the class in `stitch_jax.estimators` whose
 `name` attribute it is."""
@@ -229,13 +231,6 @@ def estimator_key(seed: int, name: str, purpose: str):
     return jax.random.fold_in(base, PURPOSE[purpose])
 
 
-def resolve_path(path) -> pathlib.Path:
-    """`path` as given, or, when relative and missing from the working directory, under the source checkout."""
-    path = pathlib.Path(path)
-    in_checkout = pathlib.Path(__file__).resolve().parents[1] / path
-    return in_checkout if not path.is_absolute() and not path.exists() and in_checkout.exists() else path
-
-
 def _denoiser(spec, overrides, data, key, work_dir: pathlib.Path, progress: bool) -> tuple:
     """A TrainedDiffusion from a DiffusionConfig JSON path (trained in `work_dir`, resuming its checkpoint) or a
     trained run directory; returns (model, {"train_s", "resumed_from_step"})."""
@@ -243,7 +238,7 @@ def _denoiser(spec, overrides, data, key, work_dir: pathlib.Path, progress: bool
     from stitch_jax.diffusion.config import DiffusionConfig
     from stitch_jax.diffusion.train import latest_checkpoint, load_trained_diffusion, train_diffusion
 
-    path = resolve_path(spec)
+    path = paths.resolve(spec)
     if path.is_dir():
         if overrides:
             raise ValueError(f"diffusion_overrides given for the trained run directory {path}")

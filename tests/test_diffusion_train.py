@@ -10,6 +10,7 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from jax import lax
 
@@ -225,3 +226,16 @@ def test_train_diffusion_type_errors(data):
         train_diffusion(CONFIG.to_dict(), data, KEY)
     with pytest.raises(TypeError, match="Transitions"):
         train_diffusion(CONFIG, np.zeros((10, 2)), KEY)
+
+
+@pytest.mark.parametrize("decay", [0.0, 0.5, 0.9, 0.99, 0.995, 0.999])
+def test_optax_incremental_update_is_the_hand_written_ema_bit_for_bit(decay):
+    """train_block's EMA, optax.incremental_update(ema, params, decay), equals decay*e + (1-decay)*p to the bit
+    (the swapped form incremental_update(params, ema, 1 - decay) does not: XLA fuses the sum in the other order)."""
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    params = {"w": jax.random.normal(keys[0], (64, 3)), "b": jnp.linspace(-3.0, 3.0, 7)}
+    ema = {"w": jax.random.normal(keys[1], (64, 3)), "b": jnp.linspace(5.0, -1.0, 7)}
+    want = jax.jit(lambda p, e: jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, e, p))(params, ema)
+    got = jax.jit(lambda p, e: optax.incremental_update(e, p, decay))(params, ema)
+    for w, g in zip(jax.tree.leaves(want), jax.tree.leaves(got)):
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(w))

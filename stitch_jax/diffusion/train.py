@@ -22,7 +22,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from jax import lax
-from tqdm.auto import tqdm
 
 from stitch_jax import checkpoint
 from stitch_jax.data.transitions import Transitions
@@ -33,6 +32,7 @@ from stitch_jax.diffusion.losses import loss
 from stitch_jax.diffusion.schedule import Schedule, cosine_schedule
 from stitch_jax.diffusion.unet import TemporalUNet, init_params
 from stitch_jax.keys import as_prng_key
+from stitch_jax.progress import Progress
 
 CHECKPOINT_DIR = "checkpoints"
 LOG_FILE = "train_log.jsonl"
@@ -133,7 +133,7 @@ def train_block(state: DiffusionTrainState, transitions: Transitions, starts, no
         value, grads = jax.value_and_grad(loss)(params, model, schedule, config, x0, obs_dim, k_loss)
         updates, opt_state = tx.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
-        ema = jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, ema, params)
+        ema = optax.incremental_update(ema, params, decay)  # decay * ema + (1 - decay) * params
         return (params, ema, opt_state, step + 1), value
 
     carry = (state.params, state.ema_params, state.opt_state, state.step)
@@ -210,6 +210,7 @@ def train_diffusion(config: DiffusionConfig, transitions: Transitions, key, *, r
     With `run_dir`, checkpoints are written every `checkpoint_every` steps and at the end; `resume=True`
     continues from the latest one (same config, key and data required, else ValueError) and ends where the
     uninterrupted run would. Without `resume`, a run_dir that already holds a checkpoint is a ValueError.
+    `progress`: True (tqdm bar), False, or a callback taking `stitch_jax.progress.ProgressEvent`s (info: loss).
     """
     if not isinstance(config, DiffusionConfig):
         raise TypeError(f"train_diffusion: config must be a DiffusionConfig, got {type(config).__name__}")
@@ -230,9 +231,8 @@ def train_diffusion(config: DiffusionConfig, transitions: Transitions, key, *, r
 
     step = int(state.step)
     device_data = jax.device_put((transitions, jnp.asarray(starts), normalizer))
-    bar = tqdm(total=config.steps, initial=step, unit="step", disable=not progress, dynamic_ncols=True,
-               desc="train diffusion")
-    try:
+    with Progress(progress, total=config.steps, initial=step, unit="step", desc="train diffusion",
+                  formats={"loss": "{:.4f}"}, dynamic_ncols=True) as bar:
         while step < config.steps:
             n = _block_length(step, config)
             started = time.perf_counter()
@@ -243,14 +243,11 @@ def train_diffusion(config: DiffusionConfig, transitions: Transitions, key, *, r
             if not np.isfinite(mean_loss):
                 raise FloatingPointError(f"diffusion training loss became {mean_loss} in the block ending at step "
                                          f"{step}")
-            bar.update(n)
-            bar.set_postfix(loss=f"{mean_loss:.4f}", refresh=False)
+            bar.update(n, loss=mean_loss)
             if run_dir is not None:
                 _log(run_dir, {"step": step, "loss": mean_loss, "steps_per_s": rate})
                 if step == config.steps or (config.checkpoint_every and step % config.checkpoint_every == 0):
                     _save(run_dir, state, normalizer, config, obs_dim, act_dim)
-    finally:
-        bar.close()
     return TrainedDiffusion(config=config, obs_dim=obs_dim, act_dim=act_dim, params=state.ema_params,
                             schedule=cosine_schedule(config.n_diffusion_steps), normalizer=normalizer)
 

@@ -13,11 +13,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from tqdm.auto import tqdm
 
 from stitch_jax.checks import positive_int
 from stitch_jax.policies.base import fold_input_normalization
 from stitch_jax.policies.gaussian import GaussianPolicy
+from stitch_jax.progress import Progress, ProgressArg
 
 _SEGMENT = 500  # training steps per jitted scan call (one progress-bar tick)
 
@@ -51,14 +51,15 @@ def fit_minibatch(
     steps: int,
     batch_size: int,
     learning_rate: float,
-    progress: bool = True,
+    progress: ProgressArg = True,
     desc: str = "train",
 ):
     """Minimise `loss_fn(params, batch, key)` with Adam (learning rate cosine-decayed to 0 over `steps`) on
     uniformly drawn minibatches of `arrays` ([N, ...] each).
 
     Runs `steps` updates as jitted `lax.scan` segments of `_SEGMENT` steps (steps beyond `steps` in the last
-    segment are masked out, so every segment has one compiled shape). Returns (params, losses [steps]).
+    segment are masked out, so every segment has one compiled shape). `progress`: True (tqdm bar), False or a
+    callback (`stitch_jax.progress`), told after each segment. Returns (params, losses [steps]).
     """
     steps, batch_size = positive_int(steps, "steps"), positive_int(batch_size, "batch_size")
     n = arrays[0].shape[0]
@@ -91,9 +92,11 @@ def fit_minibatch(
     keys = jax.random.split(key, n_segments * segment)
     keys = keys.reshape((n_segments, segment) + keys.shape[1:])
     losses = []
-    for i in tqdm(range(n_segments), desc=desc, disable=not progress):
-        params, opt_state, seg_losses = run_segment(params, opt_state, arrays, keys[i], i * segment)
-        losses.append(seg_losses)
+    with Progress(progress, total=n_segments, desc=desc) as bar:
+        for i in range(n_segments):
+            params, opt_state, seg_losses = run_segment(params, opt_state, arrays, keys[i], i * segment)
+            losses.append(seg_losses)
+            bar.update(1)
     losses = jnp.concatenate(losses)[:steps]
     if not bool(jnp.isfinite(losses).all()):
         first = int(jnp.argmax(~jnp.isfinite(losses)))

@@ -2,8 +2,8 @@
 
 purejaxrl style: the whole update (vectorised rollout of `num_envs` envs × `unroll_length` steps, GAE, epochs of
 shuffled minibatches) is one pure function; `snapshot_every` updates run as one jitted `lax.scan` chunk, and
-Python only loops over chunks (tqdm: env steps/s, mean episode return, ETA) and records a policy snapshot after
-each one.
+Python only loops over chunks (`progress`: a tqdm bar of env steps/s, mean episode return and ETA, or a
+`stitch_jax.progress` callback) and records a policy snapshot after each one.
 
 The actor is a `GaussianPolicy` with `squash="tanh"`: pre-squash samples u ~ N(μ(s), σ(s)²) are stored and the
 PPO ratio is that of the Gaussian densities of u (the tanh Jacobian depends on u only and cancels); the entropy
@@ -30,12 +30,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from tqdm.auto import tqdm
 
 from stitch_jax.checks import positive_int
 from stitch_jax.envs.acting import unroll
 from stitch_jax.policies.base import fold_input_normalization
 from stitch_jax.policies.gaussian import ACTIVATIONS, GaussianPolicy, gaussian_entropy, gaussian_log_density
+from stitch_jax.progress import Progress, ProgressArg
 
 OBS_STD_MIN = 1e-2
 """Floor of the running observation std (keeps folded first-layer weights bounded for near-constant dims)."""
@@ -371,7 +371,7 @@ def _load_state(path, ppo: "_PPO", config: PPOConfig, snapshot_every: int, key):
     return runner, snapshots, records, stored["updates_done"]
 
 
-def train_ppo(task, config: PPOConfig, key, snapshot_every: int | None = None, progress: bool = True,
+def train_ppo(task, config: PPOConfig, key, snapshot_every: int | None = None, progress: ProgressArg = True,
               max_seconds: float | None = None, max_updates: int | None = None, *, checkpoint_dir=None,
               checkpoint_every_s: float = 60.0, deadline: float | None = None):
     """Train a tanh-Gaussian actor on `task` with PPO.
@@ -412,8 +412,8 @@ def train_ppo(task, config: PPOConfig, key, snapshot_every: int | None = None, p
     elapsed = records[-1][4]
     stopped = elapsed > max_seconds if max_seconds is not None and done else False
     start, last_save = time.perf_counter() - elapsed, time.perf_counter()
-    bar = tqdm(total=n_run * config.steps_per_update, initial=done * config.steps_per_update, unit="step",
-               unit_scale=True, disable=not progress, desc=f"ppo {task.name}")
+    bar = Progress(progress, total=n_run * config.steps_per_update, initial=done * config.steps_per_update,
+                   unit="step", desc=f"ppo {task.name}", formats={"ret": "{:.1f}"}, unit_scale=True)
     remaining = chunks[len(snapshots) - 1:]
     for n in remaining if not stopped else []:
         runner, snap, ret_sum, n_done = run_chunk(runner, n)
@@ -422,8 +422,7 @@ def train_ppo(task, config: PPOConfig, key, snapshot_every: int | None = None, p
         mean_ret = ret_sum / n_done if n_done else float("nan")
         snapshots.append(snap)
         records.append((done, done * config.steps_per_update, mean_ret, n_done, time.perf_counter() - start))
-        bar.update(n * config.steps_per_update)
-        bar.set_postfix(ret=f"{mean_ret:.1f}", upd=f"{done}/{n_updates}")
+        bar.update(n * config.steps_per_update, ret=mean_ret, upd=f"{done}/{n_updates}")
         finished = done >= n_run or (max_seconds is not None and time.perf_counter() - start > max_seconds)
         now = time.perf_counter()
         if checkpoint_dir is not None and (finished or now - last_save >= checkpoint_every_s

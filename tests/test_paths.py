@@ -1,0 +1,27 @@
+"""Shipped files resolve from the package's location, not from the current directory."""
+
+import json
+
+from stitch_jax import paths
+from stitch_jax.demo import DEMO_CONFIG
+from stitch_jax.diffusion.config import DiffusionConfig
+
+
+def test_shipped_configs_load_from_any_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    tiny = paths.resolve("experiments/configs/tiny.json")
+    assert tiny == paths.EXPERIMENTS / "configs" / "tiny.json"
+    raw = json.loads(tiny.read_text())
+    assert DiffusionConfig.from_dict({k: v for k, v in raw.items() if k != "task"}).horizon == raw["horizon"]
+    assert DEMO_CONFIG.is_absolute() and json.loads(DEMO_CONFIG.read_text())
+    assert paths.TOY_FIGURES_SCRIPT.exists()
+
+
+def test_existing_and_absolute_paths_are_kept(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "experiments" / "configs").mkdir(parents=True)
+    local = tmp_path / "experiments" / "configs" / "tiny.json"
+    local.write_text("{}")
+    assert paths.resolve("experiments/configs/tiny.json").resolve() == local
+    assert paths.resolve(str(tmp_path / "missing.json")) == tmp_path / "missing.json"
+    assert paths.resolve("not/shipped.json").as_posix() == "not/shipped.json"
