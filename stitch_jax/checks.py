@@ -1,9 +1,11 @@
 """Argument checks shared by every module: one wording, one error type per kind of mistake."""
 
+import math
 import operator
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 class ArgumentError(TypeError, ValueError):
@@ -30,6 +32,16 @@ def check_int(value, what: str, minimum: int = 1) -> int:
 def positive_int(value, what: str) -> int:
     """`check_int(value, what, minimum=1)`."""
     return check_int(value, what, minimum=1)
+
+
+def check_float(value, what: str, positive: bool = False) -> float:
+    """`value` as a finite Python float (> 0 with `positive`); ArgumentError naming `what` otherwise (bools too)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(value):
+        raise ArgumentError(f"{what} must be a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise ArgumentError(f"{what} must be > 0, got {value!r}")
+    return float(value)
 
 
 def format_shape(shape: tuple) -> str:

@@ -6,11 +6,7 @@ import numpy as np
 import pytest
 
 from stitch_jax.diffusion.guidance import GuidanceConfig, adaptive_factor, guide_actions, guide_direction
-
-
-def unit_gaussian_score(mean):
-    """The reference's "score" ∇ₐ log N(a; mean(s), I) = mean(s) − a, here with a state-independent mean."""
-    return lambda obs, act: jnp.broadcast_to(mean, act.shape) - act
+from conftest import unit_gaussian_score
 
 
 def test_d4rl_closed_form():

@@ -11,7 +11,7 @@ import pytest
 
 PACKAGE = pathlib.Path(__file__).resolve().parent.parent / "stitch_jax"
 LAYERS = (
-    ("_lazy", "keys", "checks", "paths", "progress", "checkpoint", "metrics"),
+    ("_lazy", "keys", "checks", "paths", "progress", "dict_config", "checkpoint", "metrics"),
     ("data",),
     ("envs",),
     ("diffusion",),
@@ -63,7 +63,7 @@ def layer(module: str) -> int:
     return LAYER_OF[parts[1]]
 
 
-@pytest.mark.parametrize("module", MODULES)
+@pytest.mark.parametrize("module", [m for m in MODULES if not m.endswith("__main__")])  # __main__ runs the CLI
 def test_module_imports(module):
     importlib.import_module(module)
 

@@ -1,5 +1,7 @@
 """Progress reporting: callbacks see every chunk, tqdm stays the default, bad arguments are named."""
 
+import io
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,9 +21,14 @@ def test_callback_receives_cumulative_counts_and_info():
 
 
 def test_bool_gives_a_tqdm_bar_with_formatted_postfix():
-    with Progress(False, total=4, desc="quiet", formats={"loss": "{:.2f}"}) as bar:
+    out = io.StringIO()
+    with Progress(True, total=4, desc="loud", formats={"loss": "{:.2f}"}, file=out) as bar:
         bar.update(4, loss=0.123456)
-        assert bar.bar.n == 4 and bar.bar.disable and bar.done == 4
+    assert bar.done == 4 and "loud" in out.getvalue() and "4/4" in out.getvalue()
+    assert "loss=0.12" in out.getvalue() and "0.123" not in out.getvalue()
+    with Progress(False, total=4, desc="quiet") as bar:
+        bar.update(4)
+    assert bar.bar.disable and bar.done == 4
     with pytest.raises(TypeError, match="progress must be a bool or a callable"):
         Progress("yes", total=1, desc="x")
 

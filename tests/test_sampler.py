@@ -18,6 +18,7 @@ from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.sampler import sample_chunk
 from stitch_jax.diffusion.schedule import cosine_schedule
 from stitch_jax.diffusion.stitching import Rollouts, discounted_returns, num_chunks, stitch
+from conftest import unit_gaussian_score
 
 S, A = 2, 1
 MU0 = np.array([0.5, -0.3, 0.2], np.float32)  # normalised data mean per column
@@ -82,10 +83,6 @@ def exact_moments(D):
         m = gain * m + c1 * mu0 * (1 - a**2 * s0**2 / var)
         v = gain**2 * v + (np.exp(sch["posterior_log_variance_clipped"][t]) if t > 0 else 0.0)
     return m, np.sqrt(v)
-
-
-def unit_gaussian_score(mean):
-    return lambda obs, act: jnp.broadcast_to(jnp.asarray(mean, jnp.float32), act.shape) - act
 
 
 sample = jax.jit(sample_chunk, static_argnums=(3, 4))

@@ -5,13 +5,9 @@ dim_mults (1, 2, 4, 8), Adam 3e-4 on the reference's half-cosine schedule, batch
 """
 
 import dataclasses
-import json
-import math
-from typing import Any
 
-import numpy as np
-
-from stitch_jax.checks import check_int
+from stitch_jax.checks import check_float, check_int
+from stitch_jax.dict_config import DictConfig
 from stitch_jax.diffusion.unet import CONV_IMPLS, validate_unet_args
 
 LR_SCHEDULES = ("constant", "cosine", "half_cosine")
@@ -21,7 +17,7 @@ EXECUTION_FIELDS = ("block_steps", "checkpoint_every", "scan_unroll", "conv")
 
 
 @dataclasses.dataclass(frozen=True)
-class DiffusionConfig:
+class DiffusionConfig(DictConfig):
     """Diffusion model + training settings (hashable, so it can be a static jit argument).
 
     horizon: window length T; n_diffusion_steps: D; predict_epsilon: epsilon (True) or x0 (False) target;
@@ -60,18 +56,18 @@ class DiffusionConfig:
             object.__setattr__(self, "dim_mults", tuple(self.dim_mults))
         for name in ("horizon", "n_diffusion_steps", "dim", "kernel_size", "batch_size", "window_stride",
                      "block_steps", "scan_unroll"):
-            _check_int(name, getattr(self, name), minimum=1)
+            check_int(getattr(self, name), f"DiffusionConfig.{name}", minimum=1)
         for name in ("warmup_steps", "steps", "seed", "checkpoint_every"):
-            _check_int(name, getattr(self, name), minimum=0)
+            check_int(getattr(self, name), f"DiffusionConfig.{name}", minimum=0)
         for name in ("predict_epsilon", "attention"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"DiffusionConfig.{name} must be a bool, got {getattr(self, name)!r}")
         for name in ("loss_discount", "learning_rate"):
-            _check_float(name, getattr(self, name), positive=True)
-        _check_float("action_weight", self.action_weight)
+            check_float(getattr(self, name), f"DiffusionConfig.{name}", positive=True)
+        check_float(self.action_weight, "DiffusionConfig.action_weight")
         if self.action_weight < 0:
             raise ValueError(f"DiffusionConfig.action_weight must be >= 0, got {self.action_weight!r}")
-        _check_float("ema_decay", self.ema_decay)
+        check_float(self.ema_decay, "DiffusionConfig.ema_decay")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"DiffusionConfig.ema_decay must be in [0, 1), got {self.ema_decay!r}")
         if self.lr_schedule not in LR_SCHEDULES:
@@ -84,40 +80,3 @@ class DiffusionConfig:
             validate_unet_args(self.horizon, 1, self.dim, self.dim_mults, self.kernel_size, self.conv)
         except ValueError as err:
             raise ValueError(f"DiffusionConfig: {err}") from None
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict (dim_mults as a list)."""
-        d = dataclasses.asdict(self)
-        d["dim_mults"] = list(self.dim_mults)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "DiffusionConfig":
-        """Build from a dict; unknown keys are a ValueError (missing keys take the defaults)."""
-        if not isinstance(d, dict):
-            raise TypeError(f"DiffusionConfig.from_dict expects a dict, got {type(d).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"DiffusionConfig: unknown keys {unknown}; known keys are {sorted(known)}")
-        return cls(**d)
-
-    @classmethod
-    def from_json(cls, path) -> "DiffusionConfig":
-        """Read a JSON object of config fields."""
-        with open(path) as f:
-            return cls.from_dict(json.load(f))
-
-    def replace(self, **changes) -> "DiffusionConfig":
-        return dataclasses.replace(self, **changes)
-
-
-def _check_int(name, value, minimum):
-    check_int(value, f"DiffusionConfig.{name}", minimum=minimum)
-
-
-def _check_float(name, value, positive=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)) or not math.isfinite(value):
-        raise ValueError(f"DiffusionConfig.{name} must be a finite number, got {value!r}")
-    if positive and value <= 0:
-        raise ValueError(f"DiffusionConfig.{name} must be > 0, got {value!r}")

@@ -31,7 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from stitch_jax.checks import positive_int
+from stitch_jax.checks import check_float, positive_int
+from stitch_jax.dict_config import DictConfig
 from stitch_jax.envs.acting import unroll
 from stitch_jax.policies.base import fold_input_normalization
 from stitch_jax.policies.gaussian import ACTIVATIONS, GaussianPolicy, gaussian_entropy, gaussian_log_density
@@ -42,7 +43,7 @@ OBS_STD_MIN = 1e-2
 
 
 @dataclasses.dataclass(frozen=True)
-class PPOConfig:
+class PPOConfig(DictConfig):
     """PPO hyper-parameters. One update consumes `num_envs * unroll_length` env steps.
 
     `episode_length=None` uses the task's `max_episode_steps`. `anneal_lr` decays the learning rate linearly to 0
@@ -50,24 +51,39 @@ class PPOConfig:
     """
 
     total_steps: int = 1_000_000
+    """Env steps of the whole run (`num_updates` = total_steps // steps_per_update)."""
     num_envs: int = 64
+    """Parallel training envs."""
     unroll_length: int = 128
+    """Steps per env and update."""
     num_epochs: int = 10
+    """Passes over each update's batch."""
     num_minibatches: int = 8
+    """Minibatches per epoch (must divide num_envs * unroll_length)."""
     hidden: tuple[int, ...] = (64, 64)
+    """Actor MLP widths."""
     value_hidden: tuple[int, ...] = (64, 64)
+    """Critic MLP widths."""
     activation: str = "tanh"
+    """Hidden activation of actor and critic (a name of `policies.gaussian.ACTIVATIONS`)."""
     learning_rate: float = 3e-4
+    """Adam step size (eps 1e-5), after global-norm clipping at `max_grad_norm`."""
     anneal_lr: bool = True
     gamma: float = 0.99
+    """Discount of the advantages (not necessarily the evaluation discount)."""
     gae_lambda: float = 0.95
     clip_eps: float = 0.2
+    """PPO ratio clip."""
     ent_coef: float = 0.0
+    """Weight of the pre-squash Gaussian entropy bonus."""
     vf_coef: float = 0.5
+    """Weight of the critic's squared error."""
     max_grad_norm: float = 0.5
     reward_scale: float = 1.0
     init_log_std: float = 0.0
+    """Initial log σ of the actor (its log-std head starts near this constant)."""
     normalize_observations: bool = False
+    """Running mean/std input normalisation, folded into saved params."""
     episode_length: int | None = None
 
     def __post_init__(self):
@@ -88,8 +104,7 @@ class PPOConfig:
         if not 0.0 < self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
             raise ValueError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {self.gamma}, {self.gae_lambda}")
         for name in ("learning_rate", "clip_eps", "max_grad_norm", "reward_scale"):
-            if not float(getattr(self, name)) > 0.0:
-                raise ValueError(f"PPOConfig.{name} must be > 0, got {getattr(self, name)}")
+            check_float(getattr(self, name), f"PPOConfig.{name}", positive=True)
         if self.ent_coef < 0.0 or self.vf_coef < 0.0:
             raise ValueError(f"ent_coef and vf_coef must be >= 0, got {self.ent_coef}, {self.vf_coef}")
 
@@ -105,18 +120,6 @@ class PPOConfig:
         """The actor (and every snapshot's) policy object for `task`."""
         return GaussianPolicy(task.obs_dim, task.act_dim, hidden=self.hidden, squash="tanh",
                               activation=self.activation)
-
-    def to_dict(self) -> dict:
-        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
-                for f in dataclasses.fields(self)}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "PPOConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown PPOConfig fields {unknown}")
-        return cls(**d)
 
 
 class PPOLog(NamedTuple):
