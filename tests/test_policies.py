@@ -147,3 +147,20 @@ def test_bad_construction_and_input():
         policy.apply(params, jnp.zeros((5, 4)))
     with pytest.raises(ValueError, match=r"act must have shape \[\.\.\., 2\]"):
         policy.log_prob(params, jnp.zeros((5, 3)), jnp.zeros((5, 3)))
+
+
+def test_policy_classes_follow_the_protocol_and_share_the_params_helpers():
+    from stitch_jax.policies import DiffusionPolicy, Policy
+    from stitch_jax.policies.base import StackedParams
+
+    gaussian, diffusion = GaussianPolicy(3, 2, hidden=(4,)), DiffusionPolicy(3, 2, hidden=(4,), emb_dim=4)
+    for policy in (gaussian, diffusion):
+        assert isinstance(policy, Policy)
+        assert type(policy).init_stack is StackedParams.init_stack
+        assert type(policy).validate_params is StackedParams.validate_params
+        assert jax.tree_util.tree_leaves(policy) == []  # static: no pytree leaves
+        stack = policy.init_stack(jax.random.PRNGKey(0), 3)
+        assert policy.validate_params(stack, leading=(None,)) == (3,)
+        with pytest.raises(ValueError, match="positive integer"):
+            policy.init_stack(jax.random.PRNGKey(0), 0)
+    assert not isinstance(object(), Policy)

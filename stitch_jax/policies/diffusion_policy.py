@@ -27,6 +27,7 @@ from stitch_jax.diffusion.schedule import cosine_schedule
 from stitch_jax.diffusion.unet import sinusoidal_embedding
 from stitch_jax.policies.base import StackedParams, fold_input_normalization, register_static
 from stitch_jax.policies.bc import fit_minibatch, obs_actions
+from stitch_jax.progress import ProgressArg
 
 
 class NoDensityError(NotImplementedError, ValueError):
@@ -191,7 +192,7 @@ def train_diffusion_policy(
     batch_size: int = 256,
     learning_rate: float = 3e-4,
     calibration_rows: int = 8192,
-    progress: bool = True,
+    progress: ProgressArg = True,
 ) -> tuple[DiffusionPolicy, dict]:
     """Behavior-clone a DiffusionPolicy on `Transitions` or an (obs [N,S], act [N,A]) pair; act must be in [-1,1].
 
