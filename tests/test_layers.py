@@ -1,6 +1,8 @@
 """Layering: every module imports, no import cycle, and no module imports one from a higher layer.
 
-The layer order is the one ARCHITECTURE.md draws (lowest first); imports inside functions count too.
+The layer order is the one ARCHITECTURE.md draws (lowest first); an entry names a top-level module or package, or
+one module of a package (`policies.gaussian`), which then sits apart from its package. Imports inside functions
+count too.
 """
 
 import ast
@@ -13,6 +15,7 @@ PACKAGE = pathlib.Path(__file__).resolve().parent.parent / "stitch_jax"
 LAYERS = (
     ("_lazy", "keys", "checks", "paths", "progress", "dict_config", "checkpoint", "metrics"),
     ("data",),
+    ("policies.base", "policies.gaussian"),
     ("envs",),
     ("diffusion",),
     ("policies",),
@@ -58,9 +61,10 @@ def layer(module: str) -> int:
     parts = module.split(".")
     if len(parts) == 1:
         return -1  # the package itself
-    if parts[1] not in LAYER_OF:
-        raise AssertionError(f"{module} is in no layer of LAYERS; add it where ARCHITECTURE.md puts it")
-    return LAYER_OF[parts[1]]
+    for name in (".".join(parts[1:3]), parts[1]):
+        if name in LAYER_OF:
+            return LAYER_OF[name]
+    raise AssertionError(f"{module} is in no layer of LAYERS; add it where ARCHITECTURE.md puts it")
 
 
 @pytest.mark.parametrize("module", [m for m in MODULES if not m.endswith("__main__")])  # __main__ runs the CLI
@@ -108,5 +112,6 @@ def test_the_checkers_see_cycles_imports_and_unknown_layers():
     assert find_cycle({"a": {"b", "c"}, "b": {"c"}, "c": set()}) is None
     assert {"stitch_jax.envs.spec", "stitch_jax.envs.mjx_tasks"} <= imports_of("stitch_jax.envs.registry")
     assert layer("stitch_jax.estimators.base") > layer("stitch_jax.envs.rollout")
+    assert layer("stitch_jax.policies.gaussian") < layer("stitch_jax.envs.probe") < layer("stitch_jax.policies.ppo")
     with pytest.raises(AssertionError, match="no layer"):
         layer("stitch_jax.nowhere")

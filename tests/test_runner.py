@@ -58,7 +58,7 @@ class LookupWithRollouts(Lookup):
     """Lookup plus `rollouts`: real pendulum rollouts of 6 rows, shifted by +0.5, cut after step 3 of sample 0."""
 
     def rollouts(self, target_params, key):
-        from stitch_jax.diffusion.stitch import Rollouts
+        from stitch_jax.diffusion.stitching import Rollouts
         from stitch_jax.envs.rollout import rollout_trajectories
 
         real = rollout_trajectories(SUITE.task, SUITE.policy, target_params, key, 3, horizon=6)

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stitch_jax.envs.registry import TaskSpec
+from stitch_jax.envs.spec import TaskSpec
 from stitch_jax.policies.gaussian import GaussianPolicy
 
 OBS_DIM = 2
@@ -158,7 +158,7 @@ def probe_dataset(n_transitions: int, key, behavior_params=None):
 
     `behavior_params` defaults to `linear_gaussian_params(BEHAVIOR_GAIN, BEHAVIOR_OFFSET, BEHAVIOR_LOG_STD)`.
     """
-    from stitch_jax.envs.dataset import make_dataset
+    from stitch_jax.envs.collect import make_dataset
 
     if behavior_params is None:
         behavior_params = linear_gaussian_params(BEHAVIOR_GAIN, BEHAVIOR_OFFSET, BEHAVIOR_LOG_STD)

@@ -14,7 +14,7 @@ sees actions at the noise level of x_{t−1}. The states are the model's, condit
 gradient is used. (Implemented with the STITCH guidance code: `guide = π-action − a` at action_scale 1,
 unnormalised, which moves each action exactly onto the policy's.)
 
-Horizon. Windows are chained on the last state like STITCH (`stitch_jax.diffusion.stitch`): ceil(H / (T − 1))
+Horizon. Windows are chained on the last state like STITCH (`stitch_jax.diffusion.stitching`): ceil(H / (T − 1))
 chunks, each contributing its first T − 1 rows, its row T − 1 state conditioning the next chunk (fresh noise and
 a fresh action key per chunk). Alive mask and value as in STITCH: alive[t] iff s_1 .. s_t are healthy, and the
 value is the mean of Σ_{t<H} γᵗ r̂(s_t, a_t) over alive rows with r̂ a fitted `RewardModel` (default) or the task's
@@ -32,7 +32,7 @@ import numpy as np
 from stitch_jax.diffusion.config import DiffusionConfig
 from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.sampler import sample_chunk
-from stitch_jax.diffusion.stitch import discounted_returns, num_chunks
+from stitch_jax.diffusion.stitching import discounted_returns, num_chunks
 from stitch_jax.estimators.base import BatchedEstimator
 from stitch_jax.estimators.synthetic import (alive_from_healthy, check_fit_inputs, draw_initial_states,
                                              first_bad_step, fit_reward, horizon_and_gamma, initial_state_pool,

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stitch_jax.data.dataset import Transitions
+from stitch_jax.data.transitions import Transitions
 
 
 def resolve_horizon_gamma(task, horizon, gamma) -> tuple[int, float]:

@@ -30,7 +30,7 @@ import optax
 from tqdm.auto import tqdm
 
 from stitch_jax.data.normalize import Normalizer
-from stitch_jax.diffusion.stitch import discounted_returns
+from stitch_jax.diffusion.stitching import discounted_returns
 from stitch_jax.estimators.base import BatchedEstimator
 from stitch_jax.estimators.synthetic import (check_fit_inputs, draw_initial_states, first_bad_step, fit_reward,
                                              horizon_and_gamma, initial_state_pool)

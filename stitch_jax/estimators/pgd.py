@@ -34,7 +34,7 @@ import numpy as np
 from stitch_jax.diffusion.config import DiffusionConfig
 from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.sampler import sample_chunk
-from stitch_jax.diffusion.stitch import discounted_returns
+from stitch_jax.diffusion.stitching import discounted_returns
 from stitch_jax.estimators.base import BatchedEstimator
 from stitch_jax.estimators.synthetic import (alive_from_healthy, check_fit_inputs, draw_initial_states,
                                              first_bad_step, fit_reward, horizon_and_gamma, initial_state_pool,

@@ -8,7 +8,7 @@
   oracle's distribution), else uniformly from the dataset's episode-start observations;
 - `alive_from_healthy`: the alive mask of `rollout_returns` — alive[t] iff s_1 .. s_t are all healthy (the
   initial state is never checked; callers mark row 0 healthy), so with
-  `stitch_jax.diffusion.stitch.discounted_returns` the return counts the transition into termination and nothing
+  `stitch_jax.diffusion.stitching.discounted_returns` the return counts the transition into termination and nothing
   after it.
 """
 
@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stitch_jax.data.dataset import Transitions
+from stitch_jax.data.transitions import Transitions
 
 
 def check_fit_inputs(transitions, target_policy, task, who: str) -> None:
