@@ -265,7 +265,7 @@ def test_cli_set_parses_nested_typed_keys():
     ("tirals=3", "unknown key 'tirals' in the top level; known: description, task"),
     ("fit.stitch.guidance.scale=0.1", "unknown key 'scale' in fit.stitch.guidance"),
     ("fit.nosuch.x=1", "unknown key 'nosuch' in fit"),
-    ("trials=many", "expected a int like 3, got 'many'"),
+    ("trials=many", r"expected a int like \d+, got 'many'"),
     ("fit.stitch.guidance.clamp=1", "expected true or false"),
     ("trials=0", "'trials' must be a positive int"),
     ("seed.x=1", "seed is a int, not a section"),

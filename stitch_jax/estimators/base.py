@@ -41,6 +41,41 @@ class Estimator(Protocol):
         ...
 
 
+def resolve_horizon_gamma(task, horizon, gamma, who: str = "") -> tuple[int, float]:
+    """(H, γ) from the arguments, else from `task` (the oracle's); ValueError when neither gives one, or for bad
+    values. `who` (an estimator's name) prefixes the messages."""
+    at = f"{who}: " if who else ""
+    if horizon is None:
+        if task is None:
+            raise ValueError(f"{at}horizon is needed: pass horizon=... or a task (its horizon is used)")
+        horizon = task.horizon
+    if gamma is None:
+        if task is None:
+            raise ValueError(f"{at}gamma is needed: pass gamma=... or a task (its gamma is used)")
+        gamma = task.gamma
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+        raise ValueError(f"{at}horizon must be a positive int, got {horizon!r}")
+    if not 0.0 < float(gamma) <= 1.0:
+        raise ValueError(f"{at}gamma must lie in (0, 1], got {gamma!r}")
+    return int(horizon), float(gamma)
+
+
+def check_inputs(transitions, target_policy, task=None, who: str = "") -> None:
+    """TypeError unless `transitions` is a Transitions; ValueError when policy, task and data dims disagree."""
+    from stitch_jax.data.transitions import Transitions
+
+    at = f"{who}: " if who else ""
+    if not isinstance(transitions, Transitions):
+        raise TypeError(f"{at}transitions must be a stitch_jax.data.Transitions, got {type(transitions).__name__}")
+    dims = (transitions.obs_dim, transitions.act_dim)
+    if (target_policy.obs_dim, target_policy.act_dim) != dims:
+        raise ValueError(f"{at}target_policy has obs_dim/act_dim {(target_policy.obs_dim, target_policy.act_dim)}, "
+                         f"the transitions {dims}")
+    if task is not None and (task.obs_dim, task.act_dim) != dims:
+        raise ValueError(f"{at}task {task.name!r} has obs_dim/act_dim {(task.obs_dim, task.act_dim)}, the "
+                         f"transitions {dims}")
+
+
 def check_trials(trials) -> int:
     """`trials` as a positive int, else ValueError."""
     if isinstance(trials, bool) or not isinstance(trials, (int, np.integer)) or trials < 1:

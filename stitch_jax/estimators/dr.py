@@ -27,10 +27,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stitch_jax.estimators.base import BatchedEstimator, first_nonfinite
+from stitch_jax.estimators.base import BatchedEstimator, check_inputs, first_nonfinite, resolve_horizon_gamma
 from stitch_jax.estimators.fqe import CriticConfig, CriticData, critic_hyperparameters, critic_q, train_critics
-from stitch_jax.estimators.logged import (check_clip, check_inputs, discounts, log_ratios, logged_episodes,
-                                          resample_indices, resolve_behavior, resolve_horizon_gamma)
+from stitch_jax.estimators.logged import (check_clip, discounts, log_ratios, logged_episodes, resample_indices,
+                                         resolve_behavior)
 from stitch_jax.keys import as_prng_key
 
 

@@ -41,9 +41,9 @@ import numpy as np
 import optax
 
 from stitch_jax.data.normalize import Normalizer
-from stitch_jax.estimators.base import BatchedEstimator, first_nonfinite
+from stitch_jax.estimators.base import BatchedEstimator, check_inputs, first_nonfinite, resolve_horizon_gamma
 from stitch_jax.estimators.fqe import horizon_sum
-from stitch_jax.estimators.logged import check_inputs, initial_state_sampler, resolve_horizon_gamma
+from stitch_jax.estimators.logged import initial_state_sampler
 from stitch_jax.estimators.mlp import mlp_apply, mlp_init
 
 SOFTPLUS_INV_ONE = float(np.log(np.expm1(1.0)))  # softplus(SOFTPLUS_INV_ONE) = 1: weights start at 1

@@ -33,10 +33,9 @@ from stitch_jax.diffusion.config import DiffusionConfig
 from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.sampler import sample_chunk
 from stitch_jax.diffusion.stitching import discounted_returns, num_chunks
-from stitch_jax.estimators.base import BatchedEstimator
-from stitch_jax.estimators.synthetic import (alive_from_healthy, check_fit_inputs, draw_initial_states,
-                                             first_bad_step, fit_reward, horizon_and_gamma, initial_state_pool,
-                                             load_or_train_diffusion)
+from stitch_jax.estimators.base import BatchedEstimator, check_inputs, resolve_horizon_gamma
+from stitch_jax.estimators.synthetic import (alive_from_healthy, draw_initial_states, first_bad_step, fit_reward,
+                                             initial_state_pool, load_or_train_diffusion)
 from stitch_jax.keys import as_prng_key
 
 DWM_CONFIG = DiffusionConfig(horizon=8, n_diffusion_steps=16, predict_epsilon=False, dim=16, dim_mults=(1, 2, 4),
@@ -69,7 +68,7 @@ class DWM(BatchedEstimator):
             raise ValueError("DWM needs a task (reset distribution) or init_states [M, S]")
         if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
             raise ValueError(f"n_samples must be a positive int, got {n_samples!r}")
-        self.horizon, self.gamma = horizon_and_gamma(task, horizon, gamma, "DWM")
+        self.horizon, self.gamma = resolve_horizon_gamma(task, horizon, gamma, "DWM")
         self.diffusion, self.reward, self.target_policy, self.task = diffusion, reward, target_policy, task
         self.n_samples, self.unroll = int(n_samples), int(unroll)
         self.init_states = None if init_states is None else jnp.asarray(init_states, jnp.float32)
@@ -85,8 +84,8 @@ class DWM(BatchedEstimator):
         a run directory. reward: None (RewardModel), "true" (the task's exact reward) or a reward object /
         function. Other keywords go to `DWM(...)`.
         """
-        check_fit_inputs(transitions, target_policy, task, "DWM")
-        horizon, gamma = horizon_and_gamma(task, horizon, gamma, "DWM")
+        check_inputs(transitions, target_policy, task, "DWM")
+        horizon, gamma = resolve_horizon_gamma(task, horizon, gamma, "DWM")
         k_diff, k_reward = jax.random.split(as_prng_key(key))
         reward = fit_reward(reward, transitions, task, k_reward, progress=progress, reward_kwargs=reward_kwargs)
         diffusion = load_or_train_diffusion(diffusion, transitions, k_diff, progress=progress, who="DWM")

@@ -40,8 +40,8 @@ import numpy as np
 import optax
 
 from stitch_jax.data.normalize import Normalizer
-from stitch_jax.estimators.base import BatchedEstimator, first_nonfinite
-from stitch_jax.estimators.logged import check_inputs, initial_state_sampler, resolve_horizon_gamma
+from stitch_jax.estimators.base import BatchedEstimator, check_inputs, first_nonfinite, resolve_horizon_gamma
+from stitch_jax.estimators.logged import initial_state_sampler
 from stitch_jax.estimators.mlp import check_activation, mlp_apply, mlp_init
 
 TWINS = ("mean", "min")

@@ -2,7 +2,8 @@
 episodes cut at the horizon.
 
 Conventions (every baseline follows them, matching the oracle `rollout_returns`):
-- H and γ default to `task.horizon` / `task.gamma`; without a task both must be given (ValueError otherwise).
+- H and γ default to `task.horizon` / `task.gamma`; without a task both must be given (ValueError otherwise;
+  `stitch_jax.estimators.base.resolve_horizon_gamma`).
 - Logged episodes are `transitions.episodes()` cut at H steps. An episode is *complete* when it reaches H steps
   or ends in a true terminal; an episode cut short by a timeout before H steps (a time-limit truncation, e.g. the
   cut-off last episode of each logging stream) is dropped by the episode-based estimators, since its missing tail
@@ -18,36 +19,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from stitch_jax.data.transitions import Transitions
-
-
-def resolve_horizon_gamma(task, horizon, gamma) -> tuple[int, float]:
-    """(H, γ) from the arguments, else from `task`; ValueError when neither gives one, or for bad values."""
-    if horizon is None:
-        if task is None:
-            raise ValueError("horizon is needed: pass horizon=... or a task (its horizon is used)")
-        horizon = task.horizon
-    if gamma is None:
-        if task is None:
-            raise ValueError("gamma is needed: pass gamma=... or a task (its gamma is used)")
-        gamma = task.gamma
-    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
-        raise ValueError(f"horizon must be a positive int, got {horizon!r}")
-    if not 0.0 < float(gamma) <= 1.0:
-        raise ValueError(f"gamma must lie in (0, 1], got {gamma!r}")
-    return int(horizon), float(gamma)
-
-
-def check_inputs(transitions, target_policy, task=None) -> None:
-    """TypeError unless `transitions` is a Transitions; ValueError when policy, task and data dims disagree."""
-    if not isinstance(transitions, Transitions):
-        raise TypeError(f"transitions must be a stitch_jax.data.Transitions, got {type(transitions).__name__}")
-    dims = (transitions.obs_dim, transitions.act_dim)
-    if (target_policy.obs_dim, target_policy.act_dim) != dims:
-        raise ValueError(f"target_policy has obs_dim/act_dim {(target_policy.obs_dim, target_policy.act_dim)}, "
-                         f"the transitions {dims}")
-    if task is not None and (task.obs_dim, task.act_dim) != dims:
-        raise ValueError(f"task {task.name!r} has obs_dim/act_dim {(task.obs_dim, task.act_dim)}, the transitions "
-                         f"{dims}")
 
 
 def resolve_behavior(transitions, behavior, key, *, progress: bool = True, bc_kwargs: dict | None = None):

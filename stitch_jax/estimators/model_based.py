@@ -31,9 +31,8 @@ from tqdm.auto import tqdm
 
 from stitch_jax.data.normalize import Normalizer
 from stitch_jax.diffusion.stitching import discounted_returns
-from stitch_jax.estimators.base import BatchedEstimator
-from stitch_jax.estimators.synthetic import (check_fit_inputs, draw_initial_states, first_bad_step, fit_reward,
-                                             horizon_and_gamma, initial_state_pool)
+from stitch_jax.estimators.base import BatchedEstimator, check_inputs, resolve_horizon_gamma
+from stitch_jax.estimators.synthetic import (draw_initial_states, first_bad_step, fit_reward, initial_state_pool)
 from stitch_jax.keys import as_prng_key
 
 LOG_STD_MIN, LOG_STD_MAX = -8.0, 1.0
@@ -161,7 +160,7 @@ class MBR(BatchedEstimator):
         if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
             raise ValueError(f"n_samples must be a positive int, got {n_samples!r}")
         self.dynamics, self.reward, self.target_policy = dynamics, reward, target_policy
-        self.horizon, self.gamma = horizon_and_gamma(task, horizon, gamma, "MBR")
+        self.horizon, self.gamma = resolve_horizon_gamma(task, horizon, gamma, "MBR")
         self.n_samples, self.task = int(n_samples), task
         self.init_states = None if init_states is None else jnp.asarray(init_states, jnp.float32)
         self.is_terminal = is_terminal if is_terminal is not None else (task.is_terminal if task else None)
@@ -172,8 +171,8 @@ class MBR(BatchedEstimator):
             reward_kwargs: dict | None = None, is_terminal: Callable | None = None) -> "MBR":
         """Fit the dynamics ensemble (`DeltaEnsemble.fit(**dynamics_kwargs)`) and the reward (None: RewardModel,
         "true": the task's exact reward, or a reward object / function). `behavior` is not used."""
-        check_fit_inputs(transitions, target_policy, task, "MBR")
-        horizon, gamma = horizon_and_gamma(task, horizon, gamma, "MBR")
+        check_inputs(transitions, target_policy, task, "MBR")
+        horizon, gamma = resolve_horizon_gamma(task, horizon, gamma, "MBR")
         k_dyn, k_reward = jax.random.split(as_prng_key(key))
         reward = fit_reward(reward, transitions, task, k_reward, progress=progress, reward_kwargs=reward_kwargs)
         dynamics = DeltaEnsemble.fit(transitions, k_dyn, progress=progress, **(dynamics_kwargs or {}))

@@ -14,9 +14,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from stitch_jax.estimators.base import BatchedEstimator, first_nonfinite
-from stitch_jax.estimators.logged import (check_inputs, discounts, logged_episodes, resample_indices,
-                                          resolve_horizon_gamma)
+from stitch_jax.estimators.base import BatchedEstimator, check_inputs, first_nonfinite, resolve_horizon_gamma
+from stitch_jax.estimators.logged import discounts, logged_episodes, resample_indices
 
 
 class Naive(BatchedEstimator):

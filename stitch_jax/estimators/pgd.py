@@ -38,10 +38,9 @@ from stitch_jax.diffusion.config import DiffusionConfig
 from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.sampler import sample_chunk
 from stitch_jax.diffusion.stitching import discounted_returns
-from stitch_jax.estimators.base import BatchedEstimator
-from stitch_jax.estimators.synthetic import (alive_from_healthy, check_fit_inputs, draw_initial_states,
-                                             first_bad_step, fit_reward, horizon_and_gamma, initial_state_pool,
-                                             load_or_train_diffusion)
+from stitch_jax.estimators.base import BatchedEstimator, check_inputs, resolve_horizon_gamma
+from stitch_jax.estimators.synthetic import (alive_from_healthy, draw_initial_states, first_bad_step, fit_reward,
+                                             initial_state_pool, load_or_train_diffusion)
 from stitch_jax.keys import as_prng_key
 from stitch_jax.policies.scores import MODES, score
 
@@ -88,7 +87,7 @@ class PGD(BatchedEstimator):
             raise ValueError("PGD needs a task (reset distribution) or init_states [M, S]")
         if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
             raise ValueError(f"n_samples must be a positive int, got {n_samples!r}")
-        self.horizon, self.gamma = horizon_and_gamma(task, horizon, gamma, "PGD")
+        self.horizon, self.gamma = resolve_horizon_gamma(task, horizon, gamma, "PGD")
         self.length = sample_length(self.horizon, diffusion.config.dim_mults)
         self.diffusion = diffusion.replace(config=diffusion.config.replace(horizon=self.length))
         self.reward, self.target_policy, self.task = reward, target_policy, task
@@ -106,8 +105,8 @@ class PGD(BatchedEstimator):
         reward: None (RewardModel), "true" (the task's exact reward) or a reward object / function. Other
         keywords go to `PGD(...)`.
         """
-        check_fit_inputs(transitions, target_policy, task, "PGD")
-        horizon, gamma = horizon_and_gamma(task, horizon, gamma, "PGD")
+        check_inputs(transitions, target_policy, task, "PGD")
+        horizon, gamma = resolve_horizon_gamma(task, horizon, gamma, "PGD")
         k_diff, k_reward = jax.random.split(as_prng_key(key))
         reward = fit_reward(reward, transitions, task, k_reward, progress=progress, reward_kwargs=reward_kwargs)
         diffusion = load_or_train_diffusion(diffusion, transitions, k_diff, progress=progress, who="PGD")

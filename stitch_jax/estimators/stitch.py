@@ -17,7 +17,6 @@ action, "diffusion" a DiffusionPolicy); the reward is learned from the dataset u
 termination uses the task's predicate on generated raw states (none without a task or `is_terminal`).
 """
 
-import os
 from typing import Callable
 
 import jax
@@ -27,21 +26,11 @@ import numpy as np
 from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.stitching import Rollouts, discounted_returns, stitch
 from stitch_jax.estimators.base import BatchedEstimator
+from stitch_jax.estimators.synthetic import as_reward, load_or_train_diffusion
 from stitch_jax.keys import as_prng_key
 from stitch_jax.policies.scores import MODES, score
 
 RETURNS = ("full", "reference")
-
-
-def _as_reward(reward):
-    if callable(getattr(reward, "predict", None)):
-        return reward
-    if callable(reward):
-        from stitch_jax.reward import TrueReward
-
-        return TrueReward(reward)
-    raise TypeError(f"reward must have a predict(obs, act) method or be a function fn(obs, act); got "
-                    f"{type(reward).__name__}")
 
 
 def first_nonfinite_step(rollouts: Rollouts, rewards):
@@ -127,7 +116,7 @@ class StitchOPE(BatchedEstimator):
         elif init_states is not None:
             raise ValueError("give either a task (initial states from task.reset) or init_states, not both")
 
-        self.diffusion, self.reward, self.target_policy = diffusion, _as_reward(reward), target_policy
+        self.diffusion, self.reward, self.target_policy = diffusion, as_reward(reward), target_policy
         self.behavior = behavior
         self.T_gen, self.n_samples, self.gamma = int(T_gen), int(n_samples), float(gamma)
         self.score_mode, self.behavior_score_mode = score_mode, behavior_score_mode
@@ -150,20 +139,8 @@ class StitchOPE(BatchedEstimator):
         (behavior cloning with `fit_behavior_cloning`, only when negative guidance needs it). Without a task,
         initial states are the dataset's episode-start observations. Other keywords go to `StitchOPE(...)`.
         """
-        from stitch_jax.diffusion.config import DiffusionConfig
-        from stitch_jax.diffusion.train import load_trained_diffusion, train_diffusion
-
         k_diff, k_reward, k_bc = jax.random.split(as_prng_key(key), 3)
-        if isinstance(diffusion, (str, os.PathLike)):
-            diffusion = load_trained_diffusion(diffusion)
-        elif isinstance(diffusion, DiffusionConfig):
-            diffusion = train_diffusion(diffusion, transitions, k_diff, progress=progress)
-        if not all(hasattr(diffusion, name) for name in ("obs_dim", "act_dim", "config", "params")):
-            raise TypeError(f"diffusion must be a TrainedDiffusion, a run directory or a DiffusionConfig; got "
-                            f"{type(diffusion).__name__}")
-        if (diffusion.obs_dim, diffusion.act_dim) != (transitions.obs_dim, transitions.act_dim):
-            raise ValueError(f"diffusion model dims {(diffusion.obs_dim, diffusion.act_dim)} do not match the "
-                             f"transitions {(transitions.obs_dim, transitions.act_dim)}")
+        diffusion = load_or_train_diffusion(diffusion, transitions, k_diff, progress=progress, who="StitchOPE")
         if reward is None:
             from stitch_jax.reward import RewardModel
 

@@ -1,6 +1,5 @@
 """Shared pieces of the estimators that score synthetic rollouts of a learned model (MBR, PGD, DWM).
 
-- `horizon_and_gamma`: H and γ from the arguments, else from the task (the oracle's), else a ValueError;
 - `fit_reward`: the reward that scores generated rows — a fitted `RewardModel` (default), the task's exact
   `true_reward` (`reward="true"`), or a given reward object / function;
 - `load_or_train_diffusion`: a trained denoiser from a TrainedDiffusion, a run directory or a DiffusionConfig;
@@ -18,37 +17,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stitch_jax.data.transitions import Transitions
-
-
-def check_fit_inputs(transitions, target_policy, task, who: str) -> None:
-    """TypeError / ValueError when `transitions`, the policy's or the task's dims do not fit together."""
-    if not isinstance(transitions, Transitions):
-        raise TypeError(f"{who}.fit needs a Transitions, got {type(transitions).__name__}")
-    dims = (transitions.obs_dim, transitions.act_dim)
-    if (target_policy.obs_dim, target_policy.act_dim) != dims:
-        raise ValueError(f"{who}: target_policy has obs_dim/act_dim {(target_policy.obs_dim, target_policy.act_dim)}, "
-                         f"the transitions {dims}")
-    if task is not None and (task.obs_dim, task.act_dim) != dims:
-        raise ValueError(f"{who}: task {task.name!r} has obs_dim/act_dim {(task.obs_dim, task.act_dim)}, the "
-                         f"transitions {dims}")
-
-
-def horizon_and_gamma(task, horizon, gamma, who: str) -> tuple[int, float]:
-    """(H, γ): the given values, else the task's; ValueError if neither is there or they are out of range."""
-    if horizon is None:
-        if task is None:
-            raise ValueError(f"{who} needs a horizon: pass horizon=... or a task")
-        horizon = task.horizon
-    if gamma is None:
-        if task is None:
-            raise ValueError(f"{who} needs a discount: pass gamma=... or a task")
-        gamma = task.gamma
-    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
-        raise ValueError(f"{who}: horizon must be a positive int, got {horizon!r}")
-    if not 0.0 < float(gamma) <= 1.0:
-        raise ValueError(f"{who}: gamma must lie in (0, 1], got {gamma!r}")
-    return int(horizon), float(gamma)
 
 
 FAST_REWARD = dict(n_members=2, max_epochs=4, steps_per_epoch=250, patience=2)
@@ -69,6 +37,13 @@ def fit_reward(reward, transitions, task, key, *, progress: bool, reward_kwargs:
         if reward != "true" or task is None or task.true_reward is None:
             raise ValueError(f"reward={reward!r}: only 'true' is known, and it needs a task with a true_reward")
         return TrueReward(task.true_reward)
+    return as_reward(reward)
+
+
+def as_reward(reward):
+    """`reward` with a `predict(obs, act)` method as it is, a function fn(obs, act) as a `TrueReward`; else TypeError."""
+    from stitch_jax.reward import TrueReward
+
     if callable(getattr(reward, "predict", None)):
         return reward
     if callable(reward):

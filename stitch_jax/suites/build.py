@@ -128,14 +128,8 @@ def _figures(out: pathlib.Path, task: str, oracle: dict, ladder: dict) -> None:
     ax.axhline(oracle["behavior_mean"], color="tab:red", ls="--",
                label=f"behavior {oracle['behavior_mean']:.1f} ± {oracle['behavior_se']:.1f}")
     ax.set_xticks(np.arange(n))
-    ax.set_xlabel("target (sorted by oracle value)")
-    ax.set_ylabel(f"discounted return (γ={oracle['gamma']}, H={oracle['horizon']})")
-    ax.set_title(f"{task}: policy ladder")
-    ax.legend(loc="upper left")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "ladder.png")
-    plt.close(fig)
+    _finish(fig, ax, out / "ladder.png", "target (sorted by oracle value)",
+            f"discounted return (γ={oracle['gamma']}, H={oracle['horizon']})", f"{task}: policy ladder")
 
     steps = np.asarray(ladder["env_steps"], np.float64)
     ret = np.array([np.nan if r is None else r for r in ladder["train_return"]])
@@ -146,13 +140,21 @@ def _figures(out: pathlib.Path, task: str, oracle: dict, ladder: dict) -> None:
     on_curve = np.interp(steps, steps[ended], ret[ended]) if ended.any() else ret  # marks sit on the line
     ax.plot(steps[t] / 1e6, on_curve[t], "o", label="ladder snapshots")
     ax.plot(steps[b] / 1e6, on_curve[b], "s", color="tab:red", label="behavior snapshot")
-    ax.set_xlabel("PPO env steps (M)")
-    ax.set_ylabel("undiscounted training return")
-    ax.set_title(f"{task}: PPO training")
+    _finish(fig, ax, out / "training_curve.png", "PPO env steps (M)", "undiscounted training return",
+            f"{task}: PPO training")
+
+
+def _finish(fig, ax, path: pathlib.Path, xlabel: str, ylabel: str, title: str) -> None:
+    """Label, legend, grid and save one figure, then close it."""
+    import matplotlib.pyplot as plt
+
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.legend(loc="upper left")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(out / "training_curve.png")
+    fig.savefig(path)
     plt.close(fig)
 
 
