@@ -33,10 +33,9 @@ from stitch_jax.diffusion.config import DiffusionConfig
 from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.sampler import sample_chunk
 from stitch_jax.diffusion.stitching import discounted_returns, num_chunks
-from stitch_jax.estimators.base import BatchedEstimator, check_inputs, resolve_horizon_gamma
-from stitch_jax.estimators.synthetic import (alive_from_healthy, draw_initial_states, first_bad_step, fit_reward,
-                                             initial_state_pool, load_or_train_diffusion)
-from stitch_jax.keys import as_prng_key
+from stitch_jax.estimators.base import BatchedEstimator, resolve_horizon_gamma
+from stitch_jax.estimators.synthetic import (alive_from_healthy, draw_initial_states, first_bad_step,
+                                             fit_denoiser_estimator)
 
 DWM_CONFIG = DiffusionConfig(horizon=8, n_diffusion_steps=16, predict_epsilon=False, dim=16, dim_mults=(1, 2, 4),
                              learning_rate=2e-3, lr_schedule="cosine", warmup_steps=50, batch_size=64, steps=800,
@@ -84,13 +83,9 @@ class DWM(BatchedEstimator):
         a run directory. reward: None (RewardModel), "true" (the task's exact reward) or a reward object /
         function. Other keywords go to `DWM(...)`.
         """
-        check_inputs(transitions, target_policy, task, "DWM")
-        horizon, gamma = resolve_horizon_gamma(task, horizon, gamma, "DWM")
-        k_diff, k_reward = jax.random.split(as_prng_key(key))
-        reward = fit_reward(reward, transitions, task, k_reward, progress=progress, reward_kwargs=reward_kwargs)
-        diffusion = load_or_train_diffusion(diffusion, transitions, k_diff, progress=progress, who="DWM")
-        return cls(diffusion, reward, target_policy, horizon=horizon, gamma=gamma, task=task,
-                   init_states=initial_state_pool(transitions, task), **kwargs)
+        return fit_denoiser_estimator(cls, transitions, target_policy, key, task=task, horizon=horizon, gamma=gamma,
+                                      progress=progress, diffusion=diffusion, reward=reward,
+                                      reward_kwargs=reward_kwargs, who="DWM", **kwargs)
 
     def model_tree(self):
         return (self.diffusion, self.reward, self.init_states)

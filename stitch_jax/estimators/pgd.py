@@ -38,10 +38,9 @@ from stitch_jax.diffusion.config import DiffusionConfig
 from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.sampler import sample_chunk
 from stitch_jax.diffusion.stitching import discounted_returns
-from stitch_jax.estimators.base import BatchedEstimator, check_inputs, resolve_horizon_gamma
-from stitch_jax.estimators.synthetic import (alive_from_healthy, draw_initial_states, first_bad_step, fit_reward,
-                                             initial_state_pool, load_or_train_diffusion)
-from stitch_jax.keys import as_prng_key
+from stitch_jax.estimators.base import BatchedEstimator, resolve_horizon_gamma
+from stitch_jax.estimators.synthetic import (alive_from_healthy, draw_initial_states, first_bad_step,
+                                             fit_denoiser_estimator)
 from stitch_jax.policies.scores import MODES, score
 
 PGD_CONFIG = DiffusionConfig(horizon=32, n_diffusion_steps=8, predict_epsilon=False, dim=16, dim_mults=(1, 2, 4),
@@ -105,13 +104,9 @@ class PGD(BatchedEstimator):
         reward: None (RewardModel), "true" (the task's exact reward) or a reward object / function. Other
         keywords go to `PGD(...)`.
         """
-        check_inputs(transitions, target_policy, task, "PGD")
-        horizon, gamma = resolve_horizon_gamma(task, horizon, gamma, "PGD")
-        k_diff, k_reward = jax.random.split(as_prng_key(key))
-        reward = fit_reward(reward, transitions, task, k_reward, progress=progress, reward_kwargs=reward_kwargs)
-        diffusion = load_or_train_diffusion(diffusion, transitions, k_diff, progress=progress, who="PGD")
-        return cls(diffusion, reward, target_policy, horizon=horizon, gamma=gamma, task=task,
-                   init_states=initial_state_pool(transitions, task), **kwargs)
+        return fit_denoiser_estimator(cls, transitions, target_policy, key, task=task, horizon=horizon, gamma=gamma,
+                                      progress=progress, diffusion=diffusion, reward=reward,
+                                      reward_kwargs=reward_kwargs, who="PGD", **kwargs)
 
     def model_tree(self):
         return (self.diffusion, self.reward, self.init_states)

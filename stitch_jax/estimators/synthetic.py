@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from stitch_jax.estimators.base import check_inputs, resolve_horizon_gamma
+from stitch_jax.keys import as_prng_key
 
 
 FAST_REWARD = dict(n_members=2, max_epochs=4, steps_per_epoch=250, patience=2)
@@ -68,6 +70,20 @@ def load_or_train_diffusion(diffusion, transitions, key, *, progress: bool, who:
         raise ValueError(f"{who}: diffusion model dims {(diffusion.obs_dim, diffusion.act_dim)} do not match the "
                          f"transitions {(transitions.obs_dim, transitions.act_dim)}")
     return diffusion
+
+
+def fit_denoiser_estimator(cls, transitions, target_policy, key, *, task, horizon, gamma, progress: bool, diffusion,
+                           reward, reward_kwargs: dict | None, who: str, **kwargs):
+    """The shared `fit` of the denoiser-based baselines (PGD, DWM): check the inputs, resolve H and γ, fit the reward
+    (`fit_reward`), train or load the denoiser (`load_or_train_diffusion`), and build `cls(...)` with the dataset's
+    initial-state pool; `kwargs` go to `cls`."""
+    check_inputs(transitions, target_policy, task, who)
+    horizon, gamma = resolve_horizon_gamma(task, horizon, gamma, who)
+    k_diff, k_reward = jax.random.split(as_prng_key(key))
+    reward = fit_reward(reward, transitions, task, k_reward, progress=progress, reward_kwargs=reward_kwargs)
+    diffusion = load_or_train_diffusion(diffusion, transitions, k_diff, progress=progress, who=who)
+    return cls(diffusion, reward, target_policy, horizon=horizon, gamma=gamma, task=task,
+               init_states=initial_state_pool(transitions, task), **kwargs)
 
 
 def initial_state_pool(transitions, task):

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from stitch_jax.paths import resolve
 from stitch_jax.suites.recipe import DEFAULT_ROOT, RECIPE_VERSION, stream_key
 
 ARTIFACTS = ("policies", "behavior", "oracle.json", "normalizer.json", "recipe.json")
@@ -47,13 +48,6 @@ class Suite:
         return make_dataset(self.task, self.policy, self.behavior_params, n, key)
 
 
-def resolve_root(root) -> pathlib.Path:
-    """`root` as given, or — for a relative root missing from the working directory — under the source checkout."""
-    root = pathlib.Path(root)
-    in_checkout = pathlib.Path(__file__).resolve().parents[2] / root
-    return in_checkout if not root.is_absolute() and not root.exists() and in_checkout.exists() else root
-
-
 def load_suite(task_name: str, root=DEFAULT_ROOT) -> Suite:
     """Load `root/<task_name>/` (a relative `root` not found from the working directory is looked up in the
     source checkout); FileNotFoundError naming each missing artifact, ValueError on a recipe version mismatch or
@@ -62,7 +56,7 @@ def load_suite(task_name: str, root=DEFAULT_ROOT) -> Suite:
     from stitch_jax.envs.registry import make_task
     from stitch_jax.policies.gaussian import GaussianPolicy
 
-    path = resolve_root(root) / task_name
+    path = resolve(root) / task_name
     rebuild = f"rebuild with `python -m stitch_jax suite --task {task_name} --out {root}`"
     if not path.is_dir():
         raise FileNotFoundError(f"no suite for task {task_name!r} at {path}; {rebuild}")
