@@ -107,3 +107,22 @@ def test_bad_inputs_raise(logged):
     cut, _ = probe.probe_dataset(30, jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="no complete episode"):
         Naive.fit(cut, POLICY, jax.random.PRNGKey(0), horizon=30, gamma=0.9)
+
+
+def test_episode_log_prob_in_batches_equals_the_whole_array(logged, monkeypatch):
+    """The batched density (`EPISODE_BATCH` episodes at a time, here 7 so the last batch is partial) equals the
+    policy's log-density on all episodes at once, and PDIS gives the same estimate either way."""
+    from stitch_jax.estimators import logged as logged_module
+
+    data, (policy, params) = logged
+    episodes = logged_episodes(data, 20)
+    whole = policy.log_prob(params, episodes.observations, episodes.actions)
+    pdis = PDIS.fit(data, POLICY, jax.random.PRNGKey(1), task=TASK, behavior=(policy, params), horizon=20)
+    reference = pdis.estimate(TARGETS, jax.random.PRNGKey(2), trials=2)
+    monkeypatch.setattr(logged_module, "EPISODE_BATCH", 7)
+    batched = logged_module.episode_log_prob(policy, params, episodes)
+    assert batched.shape == whole.shape == (2000, 20)
+    np.testing.assert_allclose(batched, whole, rtol=1e-6, atol=1e-6)
+    small_batches = PDIS.fit(data, POLICY, jax.random.PRNGKey(1), task=TASK, behavior=(policy, params), horizon=20)
+    np.testing.assert_allclose(small_batches.estimate(TARGETS, jax.random.PRNGKey(2), trials=2), reference,
+                               rtol=1e-5, atol=1e-6)

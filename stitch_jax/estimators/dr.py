@@ -29,8 +29,8 @@ import numpy as np
 
 from stitch_jax.estimators.base import BatchedEstimator, check_inputs, first_nonfinite, resolve_horizon_gamma
 from stitch_jax.estimators.fqe import CriticConfig, CriticData, critic_hyperparameters, critic_q, train_critics
-from stitch_jax.estimators.logged import (check_clip, discounts, log_ratios, logged_episodes, resample_indices,
-                                         resolve_behavior)
+from stitch_jax.estimators.logged import (check_clip, discounts, episode_log_prob, log_ratios, logged_episodes,
+                                         resample_indices, resolve_behavior)
 from stitch_jax.keys import as_prng_key
 
 EPISODE_BATCH = 25
@@ -68,8 +68,8 @@ class DR(BatchedEstimator):
         behavior_policy, behavior_params = resolve_behavior(transitions, behavior, as_prng_key(key),
                                                             progress=progress, bc_kwargs=bc_kwargs)
         episodes = logged_episodes(transitions, horizon)
-        behavior_log_prob = jnp.where(episodes.mask > 0, behavior_policy.log_prob(
-            behavior_params, episodes.observations, episodes.actions), 0.0)
+        behavior_log_prob = jnp.where(episodes.mask > 0, episode_log_prob(behavior_policy, behavior_params, episodes),
+                                      0.0)
         return cls(CriticData.from_transitions(transitions), episodes, behavior_log_prob, target_policy, config,
                    gamma=gamma, log_ratio_clip=log_ratio_clip, n_action_samples=n_action_samples, resample=resample)
 
@@ -85,8 +85,6 @@ class DR(BatchedEstimator):
         critic = train_critics(self.config, data, gamma, self.target_policy, params, k_train)
         E, T = episodes.mask.shape
         to_go = self.config.horizon - jnp.arange(T)
-        sampled = jax.vmap(lambda k: self.target_policy.sample(params, episodes.observations, k))(
-            jax.random.split(k_act, self.n_action_samples))  # [n_action_samples, E, T, A]
         log_w = jnp.cumsum(log_ratios(self.target_policy, params, behavior_log_prob, episodes, self.log_ratio_clip),
                            axis=1)
         w = jnp.exp(log_w)
@@ -94,14 +92,16 @@ class DR(BatchedEstimator):
         weighted = discounts(T, gamma) * episodes.mask
 
         def episode_value(rows):
-            """One episode's DR sum from its rows `[T, ...]` (and its sampled actions `[n_action_samples, T, A]`)."""
-            obs, act, rewards, w, w_prev, weighted, sampled = rows
+            """One episode's DR sum from its rows `[T, ...]`, V from `n_action_samples` actions drawn with its key."""
+            obs, act, rewards, w, w_prev, weighted, k_episode = rows
             q_logged = critic_q(self.config, critic, data, gamma, obs, act, to_go)
+            sampled = jax.vmap(lambda k: self.target_policy.sample(params, obs, k))(
+                jax.random.split(k_episode, self.n_action_samples))  # [n_action_samples, T, A]
             v = jax.vmap(lambda a: critic_q(self.config, critic, data, gamma, obs, a, to_go))(sampled).mean(0)
             return jnp.sum((w * (rewards - q_logged) + w_prev * v) * weighted)
 
         rows = (episodes.observations, episodes.actions, episodes.rewards, w, w_prev, weighted,
-                jnp.swapaxes(sampled, 0, 1))
+                jax.random.split(k_act, E))
         per_episode = jax.lax.map(episode_value, rows, batch_size=min(EPISODE_BATCH, E))
         values = per_episode[resample_indices(k_resample, E, self.resample)]
         return values, first_nonfinite(values)

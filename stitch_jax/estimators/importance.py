@@ -27,8 +27,8 @@ import jax
 import jax.numpy as jnp
 
 from stitch_jax.estimators.base import BatchedEstimator, check_inputs, first_nonfinite, resolve_horizon_gamma
-from stitch_jax.estimators.logged import (check_clip, discounts, log_ratios, logged_episodes, resample_indices,
-                                         resolve_behavior)
+from stitch_jax.estimators.logged import (check_clip, discounts, episode_log_prob, log_ratios, logged_episodes,
+                                         resample_indices, resolve_behavior)
 from stitch_jax.keys import as_prng_key
 
 
@@ -58,8 +58,8 @@ class _ImportanceSampling(BatchedEstimator):
         behavior_policy, behavior_params = resolve_behavior(transitions, behavior, as_prng_key(key), progress=progress,
                                                             bc_kwargs=bc_kwargs)
         episodes = logged_episodes(transitions, horizon)
-        behavior_log_prob = jnp.where(episodes.mask > 0, behavior_policy.log_prob(
-            behavior_params, episodes.observations, episodes.actions), 0.0)
+        behavior_log_prob = jnp.where(episodes.mask > 0, episode_log_prob(behavior_policy, behavior_params, episodes),
+                                      0.0)
         return cls(episodes, behavior_log_prob, target_policy, horizon=horizon, gamma=gamma,
                    log_ratio_clip=log_ratio_clip, resample=resample)
 

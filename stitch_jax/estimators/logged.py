@@ -86,13 +86,27 @@ def resample_indices(key, n: int, resample: bool) -> jax.Array:
     return jnp.arange(n)
 
 
+EPISODE_BATCH = 256
+"""Episodes whose policy densities are computed at once (a `lax.map` over batches of them): it bounds the policy
+network's intermediates to [trials·P, 256, T, hidden] instead of [trials·P, E, T, hidden] (148 GB on the hopper
+suite's 11,360 episodes × 10 targets × 5 trials); the values do not depend on it."""
+
+
+def episode_log_prob(policy, params, episodes: LoggedEpisodes) -> jax.Array:
+    """log π(a_t|s_t) `[E, T]` on every row (padding included), `EPISODE_BATCH` episodes at a time."""
+    def rows_log_prob(rows):
+        return policy.log_prob(params, *rows)
+
+    return jax.lax.map(rows_log_prob, (episodes.observations, episodes.actions),
+                       batch_size=min(EPISODE_BATCH, episodes.n_episodes))
+
+
 def log_ratios(target_policy, target_params, behavior_log_prob, episodes: LoggedEpisodes, clip) -> jax.Array:
     """Per-step log π(a_t|s_t) − log β(a_t|s_t) `[E, T]` (0 on padding), each clipped to `clip` = (lo, hi) or None.
 
     `behavior_log_prob [E, T]` is precomputed at fit time (it does not depend on the target).
     """
-    log_target = target_policy.log_prob(target_params, episodes.observations, episodes.actions)
-    log_ratio = log_target - behavior_log_prob
+    log_ratio = episode_log_prob(target_policy, target_params, episodes) - behavior_log_prob
     if clip is not None:
         log_ratio = jnp.clip(log_ratio, clip[0], clip[1])
     return jnp.where(episodes.mask > 0, log_ratio, 0.0)
