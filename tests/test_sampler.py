@@ -15,7 +15,7 @@ from flax import struct
 
 from stitch_jax.data.normalize import Normalizer
 from stitch_jax.diffusion.guidance import GuidanceConfig
-from stitch_jax.diffusion.sampler import sample_chunk
+from stitch_jax.diffusion.sampler import SamplerConfig, sample_chunk
 from stitch_jax.diffusion.schedule import cosine_schedule
 from stitch_jax.diffusion.stitching import Rollouts, discounted_returns, num_chunks, stitch
 from conftest import unit_gaussian_score
@@ -228,3 +228,38 @@ def test_discounted_returns_counts_the_transition_into_termination():
     np.testing.assert_allclose(discounted_returns(nan_after_end, alive, gamma), ours, rtol=1e-6)
     with pytest.raises(ValueError, match="same shape"):
         discounted_returns(r, alive[:, :4], gamma)
+
+
+@pytest.mark.parametrize("sampler", [SamplerConfig(clip_denoised=True),
+                                     SamplerConfig(method="ddim", steps=8, eta=0.5, clip_denoised=True)])
+def test_clip_denoised_keeps_every_generated_entry_in_the_box(sampler):
+    """The data is N(MU0, S0²) per column (normalised); with x̂₀ clipped to MU0 ± S0 every generated entry lies in
+    that box (the last step's mean is x̂₀ itself), while unclipped samples leave it about a third of the time; a box
+    far wider than the data changes nothing."""
+    n = 2000
+    cond = jnp.asarray(np.random.default_rng(2).normal(0, 1, (n, S)), jnp.float32)
+    lo, hi = NORM.unnormalize(jnp.asarray(MU0 - S0)), NORM.unnormalize(jnp.asarray(MU0 + S0))
+    diff, key, unguided = make_diffusion(), jax.random.PRNGKey(5), GuidanceConfig.unguided()
+    clipped = sample(diff, cond, key, None, None, unguided, sampler=sampler.replace(x0_bounds=np.stack([lo, hi])))
+    free = sample(diff, cond, key, None, None, unguided, sampler=sampler.replace(clip_denoised=False))
+    z = np.asarray(NORM.normalize(clipped))[:, 1:]
+    assert np.all(z >= MU0 - S0 - 1e-4) and np.all(z <= MU0 + S0 + 1e-4)
+    outside = np.mean(np.abs(np.asarray(NORM.normalize(free))[:, 1:] - MU0) > S0)
+    assert 0.2 < outside < 0.45, outside
+    wide = np.stack([NORM.unnormalize(jnp.full(3, -1e3)), NORM.unnormalize(jnp.full(3, 1e3))])
+    np.testing.assert_allclose(sample(diff, cond, key, None, None, unguided, sampler=sampler.replace(x0_bounds=wide)),
+                               free, rtol=1e-5, atol=1e-4)
+
+
+def test_clip_denoised_needs_bounds_of_the_right_shape():
+    cond = jnp.zeros((2, S))
+    with pytest.raises(ValueError, match="needs x0_bounds"):
+        sample_chunk(make_diffusion(), cond, jax.random.PRNGKey(0), None, None, GuidanceConfig.unguided(),
+                     sampler=SamplerConfig(clip_denoised=True))
+    with pytest.raises(ValueError, match=r"shape \(2, 3\)"):
+        sample_chunk(make_diffusion(), cond, jax.random.PRNGKey(0), None, None, GuidanceConfig.unguided(),
+                     sampler=SamplerConfig(clip_denoised=True, x0_bounds=jnp.zeros((2, 4))))
+    with pytest.raises(ValueError, match="lower <= upper"):
+        SamplerConfig(clip_denoised=True, x0_bounds=np.array([[1.0, 0, 0], [0.0, 1, 1]]))
+    with pytest.raises(ValueError, match=r"shape \[2, S\+A\]"):
+        SamplerConfig(clip_denoised=True, x0_bounds=np.zeros((3, 3)))

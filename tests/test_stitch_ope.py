@@ -197,3 +197,23 @@ def test_fit_uses_dataset_episode_starts_without_a_task(unet_estimator):
     with pytest.raises(ValueError, match="do not match the transitions"):
         StitchOPE.fit(wide, est.target_policy, jax.random.PRNGKey(0), diffusion=est.diffusion,
                       reward=lambda o, a: o[..., 0], behavior=est.behavior, T_gen=5)
+
+
+def test_fit_fills_the_x0_clip_box_from_the_dataset(unet_estimator):
+    """`sampler.clip_denoised` without bounds: fit sets them to the per-column range of the logged rows (states
+    over observations and next observations, actions over actions); the estimator runs and construction without
+    bounds is an error."""
+    est, _, _ = unet_estimator
+    obs = np.array([[0.0, 1, 2], [3, -4, 5], [1, 1, 1]], np.float32)
+    next_obs = np.array([[9.0, 1, 2], [0, 0, 0], [1, 1, -7]], np.float32)
+    act = np.array([[0.5], [-0.25], [0.0]], np.float32)
+    data = Transitions(obs, act, np.zeros(3), next_obs, np.array([False, False, True]), np.zeros(3, bool))
+    fitted = StitchOPE.fit(data, est.target_policy, jax.random.PRNGKey(0), diffusion=est.diffusion,
+                           reward=lambda o, a: o[..., 0], behavior=est.behavior, T_gen=5, progress=False,
+                           sampler=SamplerConfig(clip_denoised=True))
+    np.testing.assert_array_equal(fitted.sampler.x0_bounds, [[0, -4, -7, -0.25], [9, 1, 5, 0.5]])
+    values = fitted.estimate(fitted.target_policy.init_stack(jax.random.PRNGKey(1), 2), jax.random.PRNGKey(2))
+    assert values.shape == (1, 2) and np.isfinite(values).all()
+    with pytest.raises(ValueError, match=r"clip_denoised needs x0_bounds of shape \(2, 4\)"):
+        StitchOPE(est.diffusion, TrueReward(lambda o, a: o[..., 0]), est.target_policy, behavior=est.behavior,
+                  T_gen=5, init_states=obs, sampler=SamplerConfig(clip_denoised=True))

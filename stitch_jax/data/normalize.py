@@ -28,6 +28,15 @@ class Normalizer:
         """Statistics over all rows of `concat(observations, actions)`: D = S + A."""
         return cls.fit(np.concatenate([transitions.observations, transitions.actions], axis=1), min_std)
 
+    @staticmethod
+    def column_bounds(transitions) -> np.ndarray:
+        """Per-column range `[2, S+A]` (lower, upper) of the logged rows: states over observations and
+        next_observations (so terminal states count), actions over actions."""
+        states = np.concatenate([transitions.observations, transitions.next_observations], axis=0)
+        actions = np.asarray(transitions.actions)
+        return np.stack([np.concatenate([states.min(0), actions.min(0)]),
+                         np.concatenate([states.max(0), actions.max(0)])]).astype(np.float32)
+
     @property
     def dim(self) -> int:
         return self.mean.shape[-1]

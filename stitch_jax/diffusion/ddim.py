@@ -80,13 +80,17 @@ def ddim_steps(schedule: Schedule, n_sampler_steps: int, eta) -> DDIMSteps:
                      sqrt_abar_s=sqrt_abar_s, direction_coef=jnp.sqrt(direction_var), sigma=jnp.sqrt(variance))
 
 
-def ddim_update(x_t, model_out, step: DDIMSteps, predict_epsilon: bool):
+def ddim_update(x_t, model_out, step: DDIMSteps, predict_epsilon: bool, x0_clip=None):
     """Mean and std of one DDIM step: `x_t, model_out [B, T, C]` and one step's scalars (`DDIMSteps` entries
-    `[]`) -> (`mean [B, T, C]`, `sigma []`). x̂₀ is not clipped (as in the DDPM sampler)."""
+    `[]`) -> (`mean [B, T, C]`, `sigma []`). `x0_clip [2, C]` (normalised bounds) clips x̂₀ per column and ε̂ is
+    recomputed from the clipped x̂₀; None (default): no clip, as in the DDPM sampler."""
     if predict_epsilon:
         eps = model_out
         x0 = step.sqrt_recip_abar_t * x_t - step.sqrt_recipm1_abar_t * eps  # as `losses.predict_x0`
     else:
         x0 = model_out
+        eps = (x_t - step.sqrt_abar_t * x0) / step.sqrt_one_minus_abar_t
+    if x0_clip is not None:
+        x0 = jnp.clip(x0, x0_clip[0], x0_clip[1])
         eps = (x_t - step.sqrt_abar_t * x0) / step.sqrt_one_minus_abar_t
     return step.sqrt_abar_s * x0 + step.direction_coef * eps, step.sigma

@@ -16,12 +16,20 @@ the posterior's, and the guide weighted by `span_weights` (the training steps th
 `stitch_jax.diffusion.guidance`). K = D with η = 1 is the DDPM chain up to float rounding; η = 0 is
 deterministic given the initial noise. Either prediction mode (epsilon or x0) of the denoiser works.
 Reconstruction guidance is implemented for DDPM only.
+
+x̂₀ clipping (`SamplerConfig(clip_denoised=True, x0_bounds=[lo, hi])`, issue #12; off by default, as in the
+reference's `clip_denoised=False`): at every step the denoiser's clean estimate x̂₀ is clipped, per column, to the
+box [lo, hi] (raw units `[2, S+A]`, in practice the dataset's range: `StitchOPE.fit` fills it in) before μ is
+formed, and in DDIM ε̂ is recomputed from the clipped x̂₀. It is the DDPM sampler's x̂₀ clip (Ho et al. 2020,
+§3.3, to the data's [−1, 1]), with the data's box in place of [−1, 1]: a generated state cannot leave the range
+of the logged states, so an out-of-range window cannot condition the next chunk and compound.
 """
 
 import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from stitch_jax.diffusion.ddim import ddim_steps, ddim_timesteps, ddim_update
@@ -40,12 +48,15 @@ class SamplerConfig(DictConfig):
 
     method: "ddpm" (ancestral sampling over all D training steps, the default) or "ddim". steps: the number K of
     DDIM steps (1 ≤ K ≤ D), None = all D; "ddpm" takes None only. eta: DDIM noise scale in [0, 1] (0:
-    deterministic; 1 with K = D: DDPM); "ddpm" takes 0 only.
+    deterministic; 1 with K = D: DDPM); "ddpm" takes 0 only. clip_denoised (static): clip x̂₀ to `x0_bounds`
+    (traced, raw units `[2, S+A]`: row 0 the lower, row 1 the upper bound per column; see the module doc).
     """
 
     method: str = struct.field(pytree_node=False, default="ddpm")
     steps: int | None = struct.field(pytree_node=False, default=None)
     eta: float = 0.0
+    clip_denoised: bool = struct.field(pytree_node=False, default=False)
+    x0_bounds: jnp.ndarray | None = None
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -63,6 +74,29 @@ class SamplerConfig(DictConfig):
                 raise ValueError(f"SamplerConfig.eta must lie in [0, 1], got {self.eta!r}")
             if self.method == "ddpm" and self.eta != 0.0:
                 raise ValueError(f"SamplerConfig.eta is a DDIM setting; method 'ddpm' takes eta=0, got {self.eta!r}")
+
+        if not isinstance(self.clip_denoised, bool):
+            raise TypeError(f"SamplerConfig.clip_denoised must be a bool, got {self.clip_denoised!r}")
+        if self.x0_bounds is not None and isinstance(self.x0_bounds, (np.ndarray, list, tuple)):  # not when traced
+            bounds = np.asarray(self.x0_bounds, np.float64)
+            if bounds.ndim != 2 or bounds.shape[0] != 2:
+                raise ValueError(f"SamplerConfig.x0_bounds must have shape [2, S+A] (lower, upper), got "
+                                 f"{bounds.shape}")
+            if not np.isfinite(bounds).all() or (bounds[0] > bounds[1]).any():
+                raise ValueError("SamplerConfig.x0_bounds must be finite with lower <= upper in every column")
+
+    def to_dict(self) -> dict:
+        """JSON-ready fields; x0_bounds as nested lists."""
+        d = super().to_dict()
+        d["x0_bounds"] = None if self.x0_bounds is None else np.asarray(self.x0_bounds).tolist()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SamplerConfig":
+        d = dict(d)
+        if d.get("x0_bounds") is not None:
+            d["x0_bounds"] = np.asarray(d["x0_bounds"], np.float32)
+        return super().from_dict(d)
 
     def n_steps(self, n_diffusion_steps: int) -> int:
         """Denoiser calls per chunk for a model of D = `n_diffusion_steps` training steps; ValueError if K > D."""
@@ -114,6 +148,9 @@ def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score |
     if guidance.enabled and target_score is None:
         raise ValueError("guided sampling (k_guide > 0) needs a target_score")
     reconstruct = guidance.enabled and guidance.reconstruction_scale > 0
+    if reconstruct and sampler.clip_denoised:
+        raise ValueError("x̂₀ clipping (SamplerConfig.clip_denoised) is not implemented with reconstruction guidance "
+                         "(GuidanceConfig.reconstruction_scale > 0)")
     if reconstruct and sampler.method != "ddpm":
         raise ValueError(f"reconstruction guidance (GuidanceConfig.reconstruction_scale > 0) needs the DDPM sampler, "
                          f"got method {sampler.method!r}")
@@ -122,6 +159,15 @@ def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score |
         raise ValueError(f"noise must have shape {(K + 1, n, T, S + A)} (steps + 1, n, T, S + A), got "
                          f"{tuple(noise.shape)}")
     normalizer = diffusion.normalizer
+    x0_clip = None
+    if sampler.clip_denoised:
+        if sampler.x0_bounds is None:
+            raise ValueError("SamplerConfig.clip_denoised needs x0_bounds [2, S+A] (raw units; StitchOPE.fit fills "
+                             "them in from the dataset)")
+        if tuple(jnp.shape(sampler.x0_bounds)) != (2, S + A):
+            raise ValueError(f"SamplerConfig.x0_bounds must have shape (2, {S + A}) (lower, upper over S+A = "
+                             f"{S} + {A} columns), got {tuple(jnp.shape(sampler.x0_bounds))}")
+        x0_clip = normalizer.normalize(jnp.asarray(sampler.x0_bounds, jnp.float32))
     cond = normalizer.take(0, S).normalize(cond_states)
     model, params, schedule = diffusion.model, diffusion.params, diffusion.schedule
     predict_epsilon = diffusion.config.predict_epsilon
@@ -142,14 +188,15 @@ def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score |
             mu, sigma, push = reconstruction_step(diffusion, x, t, cond_states, target_score, behavior_score, guidance)
             x = guide(mu, t, None) + push + jnp.where(t > 0, sigma, 0.0) * noise
         else:
-            mu, sigma = denoise_mean(model, params, schedule, x, jnp.full((n,), t, jnp.int32), predict_epsilon)
+            mu, sigma = denoise_mean(model, params, schedule, x, jnp.full((n,), t, jnp.int32), predict_epsilon,
+                                     x0_clip=x0_clip)
             x = guide(mu, t, None) + jnp.where(t > 0, sigma, 0.0) * noise
         return condition(x), None
 
     def ddim_step(x, inputs):
         step, weight, noise = inputs
         out = model.apply(params, x, jnp.full((n,), step.t, jnp.int32))
-        mu, sigma = ddim_update(x, out, step, predict_epsilon)
+        mu, sigma = ddim_update(x, out, step, predict_epsilon, x0_clip=x0_clip)
         return condition(guide(mu, step.t, weight) + sigma * noise), None
 
     if sampler.method == "ddpm":

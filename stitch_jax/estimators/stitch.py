@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from stitch_jax.data.normalize import Normalizer
 from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.sampler import SamplerConfig
 from stitch_jax.diffusion.stitching import Rollouts, discounted_returns, stitch
@@ -63,7 +64,8 @@ class StitchOPE(BatchedEstimator):
     initial states used when there is no task (e.g. dataset episode starts). is_terminal overrides the task's.
     returns: "full" (count the transition into termination) or "reference". sampler: SamplerConfig (default
     DDPM over all D steps; `SamplerConfig(method="ddim", steps=K, eta=0.0)` for K denoiser calls per chunk, the
-    guidance rescaled to the step size as `stitch_jax.diffusion.guidance` says). unroll: unroll of the
+    guidance rescaled to the step size as `stitch_jax.diffusion.guidance` says; `clip_denoised=True` clips x̂₀ to
+    `x0_bounds`, which `fit` sets to the dataset's per-column range). unroll: unroll of the
     denoising scan (performance only).
 
     Settings are fixed at construction, except `guidance`, `sampler` and `gamma`, which are passed to the compiled
@@ -89,6 +91,11 @@ class StitchOPE(BatchedEstimator):
         if not isinstance(self.sampler, SamplerConfig):
             raise TypeError(f"sampler must be a SamplerConfig, got {type(self.sampler).__name__}")
         self.sampler.n_steps(diffusion.config.n_diffusion_steps)
+        if self.sampler.clip_denoised and (self.sampler.x0_bounds is None
+                                           or tuple(np.shape(self.sampler.x0_bounds)) != (2, S + A)):
+            raise ValueError(f"sampler.clip_denoised needs x0_bounds of shape (2, {S + A}) (StitchOPE.fit fills them "
+                             f"in from the dataset), got "
+                             f"{None if self.sampler.x0_bounds is None else np.shape(self.sampler.x0_bounds)}")
         for who, policy in (("target_policy", target_policy), ("behavior policy", behavior and behavior[0])):
             if policy is not None and (policy.obs_dim, policy.act_dim) != (S, A):
                 raise ValueError(f"{who} has obs_dim/act_dim {(policy.obs_dim, policy.act_dim)}, the diffusion "
@@ -165,6 +172,9 @@ class StitchOPE(BatchedEstimator):
             behavior = fit_behavior_cloning(transitions, k_bc, progress=progress, **(bc_kwargs or {}))
         if task is None:
             kwargs.setdefault("init_states", transitions.observations[transitions.episode_starts()])
+        sampler = kwargs.get("sampler")
+        if sampler is not None and sampler.clip_denoised and sampler.x0_bounds is None:
+            kwargs["sampler"] = sampler.replace(x0_bounds=Normalizer.column_bounds(transitions))
         return cls(diffusion, reward, target_policy, behavior=behavior, guidance=guidance, task=task, **kwargs)
 
     # ------------------------------------------------------------------ the per-(trial, policy) program
