@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# One GPU-machine call of the issue-12 accuracy switches on a suite, with the evaluation runner, STITCH-OPE only, on
+# the tuning dataset seed (default 1; the benchmark reports seed 0). The first setting trains the eval config's
+# denoiser; the others load it. Each setting's run dir is kept, so a call cut short keeps the settings it finished:
+#   bash experiments/gpu_switches.sh OUT SECONDS task [seed]
+# Returns OUT/switches_<task>.tgz (runs/switches/<task>/*/results.{json,md}; unpack at the repo root) and
+# OUT/switches_<task>.md (one row per setting).
+set -u
+out=${1:?usage: gpu_switches.sh OUT SECONDS task [seed]}; budget=${2:?}; task=${3:?}; seed=${4:-1}
+python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .gpu-wheels/*.whl >/dev/null 2>&1
+export PYTHONPATH=.:/tmp/site PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/device_$task.txt"
+root="runs/switches/$task"; denoiser="$root/default/stitch/denoiser"; end=$(( SECONDS + budget ))
+settings=(
+  "default|"
+  "clip_denoised|--set fit.stitch.sampler={\"clip_denoised\":true}"
+  "score_in_clip|--set fit.stitch.guidance.score_in_clip=true"
+  "clip_denoised+score_in_clip|--set fit.stitch.sampler={\"clip_denoised\":true} --set fit.stitch.guidance.score_in_clip=true"
+  "reconstruction_0.3+score_in_clip|--set fit.stitch.guidance.reconstruction_scale=0.3 --set fit.stitch.guidance.score_in_clip=true"
+  "unguided|--set fit.stitch.guidance.k_guide=0"
+)
+for entry in "${settings[@]}"; do
+  name=${entry%%|*}; args=${entry#*|}; left=$(( end - SECONDS ))
+  [ "$left" -lt 60 ] && { echo "stopping before $name: ${left}s left"; break; }
+  reuse=""; [ "$name" != default ] && reuse="--set fit.stitch.diffusion=$denoiser --set fit.stitch.diffusion_overrides={}"
+  echo "== $name (${left}s left)"
+  # shellcheck disable=SC2086
+  timeout -k 10 --signal=INT "$left" python3 -m stitch_jax evaluate --task "$task" --estimators stitch --resume \
+    --set seed="$seed" $reuse $args --out "$root/$name" >> "$out/log_$task.txt" 2>&1
+  grep "^| stitch" "$root/$name/results.md" 2>/dev/null | sed "s/^| stitch/| $name/" | tee -a "$out/switches_$task.md"
+done
+tar czf "$out/switches_$task.tgz" $(ls "$root"/*/results.* 2>/dev/null)
