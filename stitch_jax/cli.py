@@ -27,7 +27,7 @@ def _train(args) -> None:
 def add_suite_arguments(parser: argparse.ArgumentParser) -> None:
     """`--task` (required), `--out`, `--seed`, resume controls and size overrides of the default recipe."""
     from stitch_jax.envs.registry import TASKS
-    from stitch_jax.suites.build import DEFAULT_WORK_ROOT
+    from stitch_jax.suites.build import DEFAULT_WORK_ROOT, STAGES
     from stitch_jax.suites.recipe import DEFAULT_ROOT
 
     parser.add_argument("--task", required=True, choices=TASKS)
@@ -38,18 +38,21 @@ def add_suite_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--work-dir", help=f"build state directory (default {DEFAULT_WORK_ROOT}/<task>)")
     parser.add_argument("--stop-after", type=float,
                         help=f"save and exit with status {EXIT_RESUMABLE} once this many seconds have passed "
-                             "(at the next PPO chunk or stage boundary); continue with --resume")
-    parser.add_argument("--total-steps", type=int, help="PPO env steps (default: the task's recipe)")
-    parser.add_argument("--num-envs", type=int, help="PPO parallel envs")
-    parser.add_argument("--snapshot-every", type=int, help="PPO updates between snapshots")
+                             "(at the next training chunk or stage boundary); continue with --resume")
+    parser.add_argument("--stop-before", choices=STAGES,
+                        help=f"save and exit with status {EXIT_RESUMABLE} before this stage (or a later one) runs, "
+                             "e.g. --stop-before screen after training; continue with --resume")
+    parser.add_argument("--total-steps", type=int, help="trainer env steps (default: the task's recipe)")
+    parser.add_argument("--num-envs", type=int, help="trainer parallel envs")
+    parser.add_argument("--snapshot-every", type=int, help="trainer updates between snapshots")
     parser.add_argument("--screen-rollouts", type=int)
     parser.add_argument("--candidates-per-target", type=int)
     parser.add_argument("--behavior-candidates", type=int)
     parser.add_argument("--oracle-rollouts", type=int)
     parser.add_argument("--dataset-transitions", type=int)
     parser.add_argument("--eval-horizon", type=int, help="oracle horizon (default: the task's)")
-    parser.add_argument("--max-ppo-seconds", type=float, help="cap on PPO wall time (<= 0: no cap)")
-    parser.add_argument("--max-ppo-updates", type=int, help="stop PPO after this many updates")
+    parser.add_argument("--max-ppo-seconds", type=float, help="cap on the trainer's wall time (<= 0: no cap)")
+    parser.add_argument("--max-ppo-updates", type=int, help="stop the trainer (PPO or SAC) after this many updates")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -58,16 +61,16 @@ def recipe_from_args(args):
     from stitch_jax.suites.recipe import default_recipe
 
     recipe = default_recipe(args.task, args.seed)
-    ppo = {k: v for k, v in (("total_steps", getattr(args, "total_steps", None)),
-                             ("num_envs", getattr(args, "num_envs", None))) if v is not None}
+    training = {k: v for k, v in (("total_steps", getattr(args, "total_steps", None)),
+                                  ("num_envs", getattr(args, "num_envs", None))) if v is not None}
     over = {k: getattr(args, k, None) for k in ("snapshot_every", "screen_rollouts", "candidates_per_target",
                                                 "behavior_candidates", "oracle_rollouts", "dataset_transitions",
                                                 "eval_horizon", "max_ppo_seconds", "max_ppo_updates")}
     over = {k: v for k, v in over.items() if v is not None}
     if over.get("max_ppo_seconds", 1.0) <= 0:
         over["max_ppo_seconds"] = None
-    if ppo:
-        over["ppo"] = dataclasses.replace(recipe.ppo, **ppo)
+    if training:
+        over[recipe.trainer] = dataclasses.replace(recipe.training, **training)
     return dataclasses.replace(recipe, **over)
 
 
@@ -78,7 +81,7 @@ def _suite(args) -> None:
     deadline = None if args.stop_after is None else t0 + args.stop_after
     try:
         suite = build_suite(recipe_from_args(args), args.out, progress=not args.no_progress, work_dir=args.work_dir,
-                            resume=args.resume, deadline=deadline)
+                            resume=args.resume, deadline=deadline, stop_before=args.stop_before)
     except BuildInterrupted as err:
         print(f"{err} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
         raise SystemExit(EXIT_RESUMABLE) from None

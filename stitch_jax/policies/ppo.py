@@ -2,8 +2,8 @@
 
 purejaxrl style: the whole update (vectorised rollout of `num_envs` envs × `unroll_length` steps, GAE, epochs of
 shuffled minibatches) is one pure function; `snapshot_every` updates run as one jitted `lax.scan` chunk, and
-Python only loops over chunks (`progress`: a tqdm bar of env steps/s, mean episode return and ETA, or a
-`stitch_jax.progress` callback) and records a policy snapshot after each one.
+Python only loops over chunks (`policies.snapshot_training`, shared with SAC; `progress`: a tqdm bar of env
+steps/s, mean episode return and ETA, or a `stitch_jax.progress` callback) and records a policy snapshot after each.
 
 The actor is a `GaussianPolicy` with `squash="tanh"`: pre-squash samples u ~ N(μ(s), σ(s)²) are stored and the
 PPO ratio is that of the Gaussian densities of u (the tanh Jacobian depends on u only and cancels); the entropy
@@ -19,16 +19,12 @@ plain GaussianPolicy params evaluated on raw observations.
 from __future__ import annotations
 
 import dataclasses
-import json
-import pathlib
-import time
 from typing import Any, NamedTuple
 
 import flax.linen as nn
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from stitch_jax.checks import check_float, positive_int
@@ -36,7 +32,8 @@ from stitch_jax.dict_config import DictConfig
 from stitch_jax.envs.acting import unroll
 from stitch_jax.policies.base import fold_input_normalization
 from stitch_jax.policies.gaussian import ACTIVATIONS, GaussianPolicy, gaussian_entropy, gaussian_log_density
-from stitch_jax.progress import Progress, ProgressArg
+from stitch_jax.policies.snapshot_training import train_in_chunks
+from stitch_jax.progress import ProgressArg
 
 OBS_STD_MIN = 1e-2
 """Floor of the running observation std (keeps folded first-layer weights bounded for near-constant dims)."""
@@ -122,20 +119,6 @@ class PPOConfig(DictConfig):
                               activation=self.activation)
 
 
-class PPOLog(NamedTuple):
-    """Per-snapshot training record (numpy `[K]`): snapshot 0 is the initial policy (no episodes, return NaN).
-
-    `mean_return` is the mean undiscounted return of the training episodes that ended during the chunk of updates
-    before the snapshot (NaN where none ended), `episodes` their count.
-    """
-
-    update: np.ndarray
-    env_steps: np.ndarray
-    mean_return: np.ndarray
-    episodes: np.ndarray
-    wall_s: np.ndarray
-
-
 class _ValueMLP(nn.Module):
     hidden: tuple[int, ...]
     activation: str
@@ -207,10 +190,13 @@ def _gae(rewards, values, next_values, terminal, end, gamma, lam):
 
 
 class _PPO:
-    """The pure pieces of one PPO run (static: task, config)."""
+    """The pure pieces of one PPO run (static: task, config); a `snapshot_training` trainer."""
+
+    name = "ppo"
 
     def __init__(self, task, config: PPOConfig):
         self.task, self.config = task, config
+        self.n_updates, self.steps_per_update = config.num_updates, config.steps_per_update
         self.policy = config.policy(task)
         self.critic = _ValueMLP(config.value_hidden, config.activation)
         self.episode_length = int(config.episode_length or task.max_episode_steps)
@@ -328,119 +314,17 @@ class _PPO:
         return runner, self.export_policy(runner), ret_sum.sum(), n_done.sum()
 
 
-class TrainingInterrupted(Exception):
-    """`train_ppo` stopped at its `deadline` after saving its state: call again with the same arguments."""
-
-
-_STATE_VERSION = 1
-
-
-def _state_config(config: PPOConfig, snapshot_every: int, n_snapshots: int, done: int) -> dict:
-    return {"version": _STATE_VERSION, "ppo": config.to_dict(), "snapshot_every": snapshot_every,
-            "n_snapshots": n_snapshots, "updates_done": done}
-
-
-def _save_state(path, runner, snapshots, records, config, snapshot_every, done) -> None:
-    from stitch_jax import checkpoint
-
-    tree = {"runner": runner, "snapshots": jax.tree.map(lambda *xs: jnp.stack(xs), *snapshots),
-            "records": np.asarray(records, np.float64)}
-    checkpoint.save(path, tree, _state_config(config, snapshot_every, len(snapshots), done))
-
-
-def _load_state(path, ppo: "_PPO", config: PPOConfig, snapshot_every: int, key):
-    """(runner, snapshots list, records list, updates done) from a `_save_state` checkpoint, or None if absent;
-    ValueError when it was written by another config."""
-    from stitch_jax import checkpoint
-
-    path = pathlib.Path(path)
-    if not (path / "config.json").exists():
-        return None
-    stored = json.loads((path / "config.json").read_text())
-    want = _state_config(config, snapshot_every, stored.get("n_snapshots"), stored.get("updates_done"))
-    if stored != want:
-        diff = sorted(k for k in want if stored.get(k) != want[k])
-        raise ValueError(f"PPO checkpoint {path} was written by another run (differs in {diff}); delete it or "
-                         "train without resume")
-    k = stored["n_snapshots"]
-    runner_like = jax.eval_shape(ppo.init, key)
-    snap_like = jax.eval_shape(lambda: ppo.policy.init_stack(jax.random.PRNGKey(0), k))
-    like = {"runner": runner_like, "snapshots": snap_like,
-            "records": np.zeros((k, 5), np.float64)}
-    tree, _ = checkpoint.restore(path, like=like)
-    runner = jax.tree.map(jnp.asarray, tree["runner"])
-    snapshots = [jax.tree.map(lambda a, i=i: jnp.asarray(a[i]), tree["snapshots"]) for i in range(k)]
-    records = [(int(r[0]), int(r[1]), float(r[2]), int(r[3]), float(r[4])) for r in tree["records"]]
-    return runner, snapshots, records, stored["updates_done"]
-
-
 def train_ppo(task, config: PPOConfig, key, snapshot_every: int | None = None, progress: ProgressArg = True,
               max_seconds: float | None = None, max_updates: int | None = None, *, checkpoint_dir=None,
               checkpoint_every_s: float = 60.0, deadline: float | None = None):
     """Train a tanh-Gaussian actor on `task` with PPO.
 
-    Snapshots are taken at update 0 (the initial policy) and after every `snapshot_every` updates (default: 20
-    snapshots after init over `config.num_updates`); a last partial chunk runs if `snapshot_every` does not divide
-    `num_updates` (one extra compile). With `max_seconds`, training stops after the first chunk that ends past
-    that wall time of training (summed over resumed runs; the log says how far it got); `max_updates` stops after
-    that many updates, which replays a time-capped run exactly (the learning-rate schedule always spans
-    `config.num_updates`).
-
-    With `checkpoint_dir`, the whole training state (runner with env states and key, snapshots, log) is saved there
-    (orbax, atomically) after a chunk once `checkpoint_every_s` seconds have passed since the last save, and at the
-    end; a later call with the same arguments resumes from it and gives the same result as an uninterrupted run.
-    `deadline` (a `time.perf_counter()` value) saves and raises `TrainingInterrupted` after the first chunk past it.
+    Snapshots, time and update caps, checkpoints, resume and `deadline` (raising `TrainingInterrupted`) as in
+    `policies.snapshot_training.train_in_chunks`; `max_updates` replays a time-capped run exactly (the
+    learning-rate schedule always spans `config.num_updates`).
 
     Returns `(params, snapshots, log)`: final GaussianPolicy params (raw obs), snapshots stacked `[K, ...]`
-    (`snapshots[-1]` = `params`), and a `PPOLog` of `[K]` arrays. `config.policy(task)` evaluates them.
+    (`snapshots[-1]` = `params`), and a `TrainingLog` of `[K]` arrays. `config.policy(task)` evaluates them.
     """
-    n_updates = config.num_updates
-    snapshot_every = positive_int(snapshot_every or max(1, n_updates // 20), "snapshot_every")
-    if max_updates is not None and not 1 <= int(max_updates) <= n_updates:
-        raise ValueError(f"max_updates must be in [1, {n_updates}], got {max_updates}")
-    n_run = n_updates if max_updates is None else int(max_updates)
-    chunks = [snapshot_every] * (n_run // snapshot_every)
-    if n_run % snapshot_every:
-        chunks.append(n_run % snapshot_every)
-    ppo = _PPO(task, config)
-    restored = None if checkpoint_dir is None else _load_state(checkpoint_dir, ppo, config, snapshot_every, key)
-    if restored is None:
-        runner = jax.jit(ppo.init)(key)
-        snapshots = [ppo.export_policy(runner)]
-        records = [(0, 0, float("nan"), 0, 0.0)]
-        done = 0
-    else:
-        runner, snapshots, records, done = restored
-    run_chunk = jax.jit(ppo.run_updates, static_argnums=1)
-    elapsed = records[-1][4]
-    stopped = elapsed > max_seconds if max_seconds is not None and done else False
-    start, last_save = time.perf_counter() - elapsed, time.perf_counter()
-    bar = Progress(progress, total=n_run * config.steps_per_update, initial=done * config.steps_per_update,
-                   unit="step", desc=f"ppo {task.name}", formats={"ret": "{:.1f}"}, unit_scale=True)
-    remaining = chunks[len(snapshots) - 1:]
-    for n in remaining if not stopped else []:
-        runner, snap, ret_sum, n_done = run_chunk(runner, n)
-        ret_sum, n_done = float(ret_sum), int(n_done)
-        done += n
-        mean_ret = ret_sum / n_done if n_done else float("nan")
-        snapshots.append(snap)
-        records.append((done, done * config.steps_per_update, mean_ret, n_done, time.perf_counter() - start))
-        bar.update(n * config.steps_per_update, ret=mean_ret, upd=f"{done}/{n_updates}")
-        finished = done >= n_run or (max_seconds is not None and time.perf_counter() - start > max_seconds)
-        now = time.perf_counter()
-        if checkpoint_dir is not None and (finished or now - last_save >= checkpoint_every_s
-                                           or (deadline is not None and now > deadline)):
-            _save_state(checkpoint_dir, runner, snapshots, records, config, snapshot_every, done)
-            last_save = time.perf_counter()
-        if finished:
-            break
-        if deadline is not None and now > deadline:
-            bar.close()
-            raise TrainingInterrupted(f"PPO on {task.name} stopped at update {done}/{n_run} (deadline); state saved "
-                                      f"in {checkpoint_dir}" if checkpoint_dir else f"PPO stopped at update {done}")
-    bar.close()
-    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *snapshots)
-    cols = list(zip(*records))
-    log = PPOLog(np.array(cols[0], np.int64), np.array(cols[1], np.int64), np.array(cols[2], np.float64),
-                 np.array(cols[3], np.int64), np.array(cols[4], np.float64))
-    return snapshots[-1], stacked, log
+    return train_in_chunks(_PPO(task, config), key, snapshot_every, progress, max_seconds, max_updates,
+                           checkpoint_dir=checkpoint_dir, checkpoint_every_s=checkpoint_every_s, deadline=deadline)

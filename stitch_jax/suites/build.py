@@ -1,7 +1,9 @@
-"""Building a benchmark suite, resumably: PPO ladder, screening, oracle, ladder and behavior, dataset statistics.
+"""Building a benchmark suite, resumably: policy ladder (PPO or SAC), screening, oracle, ladder and behavior,
+dataset statistics.
 
 `build_suite(recipe, out_root)`
-1. trains PPO on the task, keeping snapshots along training (snapshot 0 = the initial, near-random policy);
+1. trains the recipe's trainer (PPO or SAC) on the task, keeping snapshots along training (snapshot 0 = the
+   initial, near-random policy);
 2. screens every snapshot with `screen_rollouts` rollouts;
 3. takes as candidates the `candidates_per_target` snapshots whose screened values are nearest to each of the
    `n_targets` evenly spaced levels between the worst and best screened value, plus the `behavior_candidates`
@@ -16,16 +18,19 @@
     behavior/          orbax checkpoint of the behavior params
     oracle.json        per-target and behavior mean discounted return, standard error, n, horizon, gamma
     normalizer.json    mean/std over concat(obs, act) of the behavior dataset (D = S + A) and dataset summary
-    recipe.json        recipe, policy spec, snapshot indices, PPO training log, timings, device
+    recipe.json        recipe, policy spec, snapshot indices, training log, timings, device
     README.md          the ladder's table of true values, spread and behavior position, build times
     ladder.png         oracle value per target with SE bars, the behavior's value marked
-    training_curve.png PPO training return against env steps, ladder and behavior snapshots marked
+    training_curve.png training return against env steps, ladder and behavior snapshots marked
 
-Resumable: every stage keeps its state under `work_dir` (default `runs/suite-build/<task>`): PPO's whole training
-state as an orbax checkpoint at least every `checkpoint_every_s` seconds, then `screen.json` and `oracle.json` as
-each stage ends. `resume=True` continues from there and gives the same suite as an uninterrupted build (same
-keys, same chunks); a `deadline` (a `time.perf_counter()` value) saves and raises `BuildInterrupted` at the next
-stage boundary or PPO chunk past it. Without `resume`, the work directory is cleared first.
+Resumable: every stage keeps its state under `work_dir` (default `runs/suite-build/<task>`): the trainer's whole
+state as an orbax checkpoint in `<work_dir>/<ppo|sac>/` at least every `checkpoint_every_s` seconds (layout in
+`policies.snapshot_training`; once training is over its `state/` may be deleted), then `screen.json` and
+`oracle.json` as each stage ends. `resume=True` continues from there and gives the same suite as an uninterrupted
+build (same keys, same chunks); a `deadline` (a `time.perf_counter()` value) saves and raises `BuildInterrupted`
+at the next stage boundary or training chunk past it, and `stop_before` (one of `STAGES`) raises it before that
+stage or any later one that still has to run (e.g. train on one machine, finish on another). Without `resume`,
+the work directory is cleared first.
 
 Datasets are not stored: `Suite.dataset()` regenerates them from the recipe's seed (`make_dataset`).
 "About 1/3 of the best return" is defined on the min–max scale of the candidates' true values,
@@ -50,6 +55,8 @@ from stitch_jax.suites.selection import gap_ratio, screen_candidates, select_beh
 
 DEFAULT_WORK_ROOT = "runs/suite-build"
 CHECKPOINT_EVERY_S = 60.0
+STAGES = ("screen", "oracle", "dataset")
+"""The stages after training, in order (`stop_before` names one)."""
 
 
 class BuildInterrupted(Exception):
@@ -84,17 +91,18 @@ def behavior_offset(oracle: dict, fraction: float) -> float:
 
 def _readme(task: str, recipe: SuiteRecipe, oracle: dict, ladder: dict, timings: dict, device: str) -> str:
     best = max((r for r in ladder["train_return"] if r is not None), default=float("nan"))
+    trainer = recipe.trainer.upper()
     rows = [f"# Suite `{task}`", "",
-            f"Recipe version {recipe.version}, seed {recipe.seed}. PPO: {ladder['ppo_env_steps']:,} env steps "
-            f"({ladder['ppo_updates']} updates, {ladder['n_snapshots']} snapshots screened with "
+            f"Recipe version {recipe.version}, seed {recipe.seed}. {trainer}: {ladder['train_env_steps']:,} env "
+            f"steps ({ladder['train_updates']} updates, {ladder['n_snapshots']} snapshots screened with "
             f"{recipe.screen_rollouts} rollouts each, {len(ladder['candidates'])} candidates evaluated by the "
             f"oracle). Oracle: {oracle['n']} rollouts per policy, horizon {oracle['horizon']}, γ = {oracle['gamma']}; "
             "true value = mean discounted return ± standard error, with stochastic tanh-Gaussian actions. Training "
             "return: mean undiscounted return (episodes of at most "
-            f"{recipe.ppo.episode_length or 'the task’s'} steps) of the PPO training episodes that ended in the "
-            "chunk of updates before the snapshot (– if none ended); best training return "
+            f"{recipe.training.episode_length or 'the task’s'} steps) of the {trainer} training episodes that ended "
+            "in the chunk of updates before the snapshot (– if none ended); best training return "
             f"{_fmt(best)}.", "",
-            "| target | snapshot | PPO env steps | training return | screened value | true value ± SE |",
+            f"| target | snapshot | {trainer} env steps | training return | screened value | true value ± SE |",
             "|---:|---:|---:|---:|---:|---:|"]
     names = [str(i) for i in range(len(ladder["targets"]))] + ["behavior"]
     snaps = ladder["targets"] + [ladder["behavior"]]
@@ -116,7 +124,7 @@ def _readme(task: str, recipe: SuiteRecipe, oracle: dict, ladder: dict, timings:
     return "\n".join(rows)
 
 
-def _figures(out: pathlib.Path, task: str, oracle: dict, ladder: dict) -> None:
+def _figures(out: pathlib.Path, task: str, trainer: str, oracle: dict, ladder: dict) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -140,8 +148,8 @@ def _figures(out: pathlib.Path, task: str, oracle: dict, ladder: dict) -> None:
     on_curve = np.interp(steps, steps[ended], ret[ended]) if ended.any() else ret  # marks sit on the line
     ax.plot(steps[t] / 1e6, on_curve[t], "o", label="ladder snapshots")
     ax.plot(steps[b] / 1e6, on_curve[b], "s", color="tab:red", label="behavior snapshot")
-    _finish(fig, ax, out / "training_curve.png", "PPO env steps (M)", "undiscounted training return",
-            f"{task}: PPO training")
+    _finish(fig, ax, out / "training_curve.png", f"{trainer} env steps (M)", "undiscounted training return",
+            f"{task}: {trainer} training")
 
 
 def _finish(fig, ax, path: pathlib.Path, xlabel: str, ylabel: str, title: str) -> None:
@@ -176,8 +184,9 @@ class _Work:
         stored = self.read("recipe")
         if stored is None:
             self.write("recipe", recipe.to_dict())
-        elif stored != json.loads(json.dumps(recipe.to_dict())):
-            diff = sorted(k for k, v in json.loads(json.dumps(recipe.to_dict())).items() if stored.get(k) != v)
+        elif SuiteRecipe.from_dict(stored) != recipe:
+            stored = SuiteRecipe.from_dict(stored).to_dict()
+            diff = sorted(k for k, v in recipe.to_dict().items() if stored.get(k) != v)
             raise ValueError(f"cannot resume: the build state in {path} belongs to another recipe (differs in "
                              f"{diff}); build without --resume to start over")
         self.timings = self.read("timings") or {}
@@ -202,43 +211,51 @@ class _Work:
 
 def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = True, *, work_dir=None,
                 resume: bool = False, deadline: float | None = None,
-                checkpoint_every_s: float = CHECKPOINT_EVERY_S):
+                checkpoint_every_s: float = CHECKPOINT_EVERY_S, stop_before: str | None = None):
     """Train, select, evaluate and write `out_root/<recipe.task>/`; returns the loaded `Suite` (see module doc)."""
     from stitch_jax import checkpoint
     from stitch_jax.data.normalize import Normalizer
     from stitch_jax.envs.collect import make_dataset
     from stitch_jax.envs.registry import make_task
     from stitch_jax.envs.rollout import rollout_returns
-    from stitch_jax.policies.ppo import TrainingInterrupted, train_ppo
+    from stitch_jax.policies.ppo import train_ppo
+    from stitch_jax.policies.sac import train_sac
+    from stitch_jax.policies.snapshot_training import TrainingInterrupted
     from stitch_jax.suites.load import load_suite
 
+    if stop_before is not None and stop_before not in STAGES:
+        raise ValueError(f"stop_before must be one of {STAGES} or None, got {stop_before!r}")
     task = make_task(recipe.task)
     horizon = int(recipe.eval_horizon or task.horizon)
     gamma = float(task.gamma)
-    policy = recipe.ppo.policy(task)
+    policy = recipe.training.policy(task)
     work = _Work(pathlib.Path(work_dir or pathlib.Path(DEFAULT_WORK_ROOT) / recipe.task), recipe, resume)
 
     def check_deadline(stage: str):
+        if stop_before is not None and STAGES.index(stage) >= STAGES.index(stop_before):
+            raise BuildInterrupted(f"suite {recipe.task}: stopped before the {stage} stage (stop_before="
+                                   f"{stop_before!r}); state in {work.path}, continue with --resume")
         if deadline is not None and time.perf_counter() > deadline:
-            raise BuildInterrupted(f"suite {recipe.task}: stopped before {stage} (deadline); state in {work.path}, "
-                                   "continue with --resume")
+            raise BuildInterrupted(f"suite {recipe.task}: stopped before the {stage} stage (deadline); state in "
+                                   f"{work.path}, continue with --resume")
 
+    train = {"ppo": train_ppo, "sac": train_sac}[recipe.trainer]
     try:
-        _, snapshots, log = work.timed("ppo", train_ppo, task, recipe.ppo, stream_key(recipe.seed, "ppo"),
+        _, snapshots, log = work.timed(recipe.trainer, train, task, recipe.training, stream_key(recipe.seed, "ppo"),
                                        snapshot_every=recipe.snapshot_every, progress=progress,
                                        max_seconds=recipe.max_ppo_seconds, max_updates=recipe.max_ppo_updates,
-                                       checkpoint_dir=work.path / "ppo", checkpoint_every_s=checkpoint_every_s,
-                                       deadline=deadline)
+                                       checkpoint_dir=work.path / recipe.trainer,
+                                       checkpoint_every_s=checkpoint_every_s, deadline=deadline)
     except TrainingInterrupted as err:
         raise BuildInterrupted(f"suite {recipe.task}: {err}; continue with --resume") from None
     n_snap = int(log.update.size)
     if n_snap <= recipe.n_targets:
-        raise ValueError(f"PPO stopped after {n_snap} snapshots (max_ppo_seconds={recipe.max_ppo_seconds}), fewer "
-                         f"than n_targets + 1 = {recipe.n_targets + 1}")
+        raise ValueError(f"{recipe.trainer.upper()} stopped after {n_snap} snapshots (max_ppo_seconds="
+                         f"{recipe.max_ppo_seconds}), fewer than n_targets + 1 = {recipe.n_targets + 1}")
 
     screen = work.read("screen")
     if screen is None:
-        check_deadline("screening")
+        check_deadline("screen")
         screen = np.asarray(work.timed("screen", rollout_returns, task, policy, snapshots,
                                        stream_key(recipe.seed, "screen"), recipe.screen_rollouts, horizon=horizon,
                                        gamma=gamma), np.float64).mean(1).tolist()
@@ -249,7 +266,7 @@ def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = Tru
 
     stage = work.read("oracle")
     if stage is None:
-        check_deadline("the oracle")
+        check_deadline("oracle")
         returns = work.timed("oracle", rollout_returns, task, policy, _take(snapshots, candidates),
                              stream_key(recipe.seed, "oracle"), recipe.oracle_rollouts, horizon=horizon, gamma=gamma)
         mean, se = _mean_se(returns)
@@ -265,7 +282,7 @@ def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = Tru
               "horizon": horizon, "gamma": gamma, "behavior_mean": float(mean[b_pos]),
               "behavior_se": float(se[b_pos]), "snapshots": ladder_idx.tolist(), "behavior_snapshot": behavior_idx}
 
-    check_deadline("the dataset")
+    check_deadline("dataset")
     data = work.timed("dataset", make_dataset, task, policy, behavior_params, recipe.dataset_transitions,
                       stream_key(recipe.seed, "dataset"))
     norm = Normalizer.for_transitions(data)
@@ -277,7 +294,7 @@ def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = Tru
 
     ladder = {"targets": ladder_idx.tolist(), "behavior": behavior_idx, "n_snapshots": n_snap,
               "candidates": candidates.tolist(), "candidate_mean": mean.tolist(), "candidate_se": se.tolist(),
-              "ppo_updates": int(log.update[-1]), "ppo_env_steps": int(log.env_steps[-1]),
+              "train_updates": int(log.update[-1]), "train_env_steps": int(log.env_steps[-1]),
               "screen": screen.tolist(), "update": log.update.tolist(), "env_steps": log.env_steps.tolist(),
               "train_return": [_json_float(x) for x in log.mean_return], "train_episodes": log.episodes.tolist(),
               "train_wall_s": log.wall_s.tolist()}
@@ -295,5 +312,5 @@ def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = Tru
     (out / "normalizer.json").write_text(json.dumps(normalizer, indent=2))
     (out / "recipe.json").write_text(json.dumps(record, indent=2))
     (out / "README.md").write_text(_readme(recipe.task, recipe, oracle, ladder, work.timings, device))
-    _figures(out, recipe.task, oracle, ladder)
+    _figures(out, recipe.task, recipe.trainer.upper(), oracle, ladder)
     return load_suite(recipe.task, out_root)
