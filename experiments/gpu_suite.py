@@ -1,6 +1,6 @@
 """Build the MJX suites (hopper, walker2d, halfcheetah) on the GPU box, with timings.
 
-For each task: `build_suite(default_recipe(task))` (PPO with snapshots, 32-rollout screening of every snapshot,
+For each task: `build_suite(default_recipe(task))` (PPO or SAC with snapshots, 32-rollout screening of every snapshot,
 200-rollout oracle at horizon 768 for ~20 candidates, ladder + behavior selection, 1M-transition behavior dataset
 for the normaliser stats), then the oracle benchmark of the issue: 10 targets × 200 rollouts × 768 steps, timed cold (compile + run)
 and warm (run only). Writes OUT/<task>/ (the suite folder; copy it to experiments/suite/<task>/) and
@@ -31,10 +31,14 @@ from stitch_jax.suites.recipe import default_recipe, stream_key  # noqa: E402
 def tiny_recipe(task: str):
     """Sizes for a CPU end-to-end check only (seconds of env steps; the compiles dominate)."""
     recipe = default_recipe(task)
-    ppo = dataclasses.replace(recipe.ppo, total_steps=4 * 8 * 4, num_envs=4, unroll_length=8, num_minibatches=2,
-                              num_epochs=1, hidden=(16, 16), value_hidden=(16, 16))
-    return dataclasses.replace(recipe, ppo=ppo, snapshot_every=1, n_targets=3, screen_rollouts=2, oracle_rollouts=3,
-                               dataset_transitions=64, eval_horizon=8, max_ppo_seconds=None)
+    if recipe.trainer == "ppo":
+        training = dataclasses.replace(recipe.ppo, total_steps=4 * 8 * 4, num_envs=4, unroll_length=8,
+                                       num_minibatches=2, num_epochs=1, hidden=(16, 16), value_hidden=(16, 16))
+    else:
+        training = dataclasses.replace(recipe.sac, total_steps=4 * 4, num_envs=4, gradient_steps=1, hidden=(16, 16),
+                                       critic_hidden=(16, 16), batch_size=8, replay_size=16, warmup_steps=4)
+    return dataclasses.replace(recipe, **{recipe.trainer: training}, snapshot_every=1, n_targets=3, screen_rollouts=2,
+                               oracle_rollouts=3, dataset_transitions=64, eval_horizon=8, max_ppo_seconds=None)
 
 
 def bench_oracle(suite, n_rollouts: int, horizon: int) -> dict:
@@ -66,8 +70,9 @@ def run_task(task: str, out_root: pathlib.Path, tiny: bool, bench: bool, ppo_sec
     rec = suite.recipe
     t = rec["timings_s"]
     row = {"task": task, "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
-           "ppo_env_steps": rec["ladder"]["ppo_env_steps"], "ppo_updates": rec["ladder"]["ppo_updates"],
-           "ppo_s": t["ppo"], "ppo_env_steps_per_s": rec["ladder"]["ppo_env_steps"] / t["ppo"],
+           "trainer": recipe.trainer, "train_env_steps": rec["ladder"]["train_env_steps"],
+           "train_updates": rec["ladder"]["train_updates"], "train_s": t[recipe.trainer],
+           "train_env_steps_per_s": rec["ladder"]["train_env_steps"] / t[recipe.trainer],
            "final_train_return": rec["ladder"]["train_return"][-1], "screen_s": t["screen"],
            "oracle_candidates": len(rec["ladder"]["candidates"]), "oracle_s": t["oracle"], "dataset_s": t["dataset"], "build_s": total,
            "ladder_min": float(suite.oracle_values[0]), "ladder_max": float(suite.oracle_values[-1]),
@@ -81,7 +86,7 @@ def run_task(task: str, out_root: pathlib.Path, tiny: bool, bench: bool, ppo_sec
 
 
 def table(rows) -> str:
-    head = ("| task | device | PPO env steps | PPO s | PPO steps/s | final train return | screen s "
+    head = ("| task | device | trainer env steps | trainer s | trainer steps/s | final train return | screen s "
             "| oracle s (C candidates × n × H) | bench cold / warm s (10 × n × H) | dataset s | build s "
             "| ladder min → max | behavior |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
@@ -89,8 +94,8 @@ def table(rows) -> str:
         b = r.get("oracle_bench")
         bench = f"{b['cold_s']:.1f} / {b['warm_s']:.1f}" if b else "–"
         ret = r["final_train_return"]
-        lines.append(f"| {r['task']} | {r['device']} | {r['ppo_env_steps']:,} | {r['ppo_s']:.1f} | "
-                     f"{r['ppo_env_steps_per_s']:,.0f} | {'–' if ret is None else f'{ret:.1f}'} | "
+        lines.append(f"| {r['task']} | {r['device']} | {r['trainer']} {r['train_env_steps']:,} | {r['train_s']:.1f} | "
+                     f"{r['train_env_steps_per_s']:,.0f} | {'–' if ret is None else f'{ret:.1f}'} | "
                      f"{r['screen_s']:.1f} | {r['oracle_s']:.1f} (C = {r['oracle_candidates']}) | {bench} | "
                      f"{r['dataset_s']:.1f} | {r['build_s']:.1f} | "
                      f"{r['ladder_min']:.1f} → {r['ladder_max']:.1f} | {r['behavior_value']:.1f} |")

@@ -77,6 +77,8 @@ def main(argv=None):
     args = parser.parse_args(argv)
     task = make_task(args.task)
     base = default_recipe(args.task).ppo
+    if base is None:
+        parser.error(f"the suite recipe of {args.task} trains with SAC, not PPO: no PPO config to sweep from")
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     result = {"task": args.task, "device": str(jax.devices()[0].device_kind), "jax": jax.__version__,

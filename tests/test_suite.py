@@ -1,4 +1,5 @@
-"""Suite: ladder / behavior selection, recipe checks, loading errors, the committed suites, resumable builds."""
+"""Suite: ladder / behavior selection, recipe checks (PPO and SAC), loading errors, the committed suites, resumable
+builds."""
 
 import dataclasses
 import itertools
@@ -14,6 +15,8 @@ import pytest
 
 from stitch_jax import checkpoint
 from stitch_jax.envs import rollout_returns
+from stitch_jax.policies.ppo import PPOConfig
+from stitch_jax.policies.sac import SACConfig
 from stitch_jax.suites import load_suite, select_ladder
 from stitch_jax.suites.build import BuildInterrupted, behavior_offset, build_suite
 from stitch_jax.suites.recipe import RECIPE_VERSION, SuiteRecipe, default_recipe
@@ -92,12 +95,31 @@ def test_screen_candidates_grow_until_ladder_and_behavior_fit():
 def test_recipe_round_trip_and_validation():
     recipe = default_recipe("pendulum")
     assert SuiteRecipe.from_dict(json.loads(json.dumps(recipe.to_dict()))) == recipe
+    sac = default_recipe("halfcheetah")
+    assert (sac.trainer, sac.ppo, sac.training) == ("sac", None, sac.sac)
+    assert SuiteRecipe.from_dict(json.loads(json.dumps(sac.to_dict()))) == sac
+    assert SuiteRecipe("pendulum").training == PPOConfig()
+    with pytest.raises(ValueError, match="either ppo or sac"):
+        SuiteRecipe("halfcheetah", ppo=recipe.ppo, sac=sac.sac)
+    with pytest.raises(ValueError, match="18750 SAC updates with snapshot_every=2000"):
+        dataclasses.replace(sac, snapshot_every=2000)
     with pytest.raises(ValueError, match="recipe version"):
         SuiteRecipe.from_dict({**recipe.to_dict(), "version": RECIPE_VERSION + 1})
     with pytest.raises(ValueError, match="fewer than n_targets"):
         SuiteRecipe("pendulum", ppo=recipe.ppo, snapshot_every=100)
     with pytest.raises(ValueError, match="unknown task"):
         default_recipe("cartpole")
+
+
+@pytest.mark.parametrize("task", COMMITTED)
+def test_committed_recipe_json_loads_as_a_recipe(task):
+    """The recipe fields of every committed recipe.json (written before recipes could name SAC) load as PPO
+    recipes, their missing fields at the defaults."""
+    record = json.loads((ROOT / task / "recipe.json").read_text())
+    names = {f.name for f in dataclasses.fields(SuiteRecipe)}
+    recipe = SuiteRecipe.from_dict({k: v for k, v in record.items() if k in names})
+    assert (recipe.task, recipe.trainer, recipe.sac) == (task, "ppo", None)
+    assert recipe.ppo.to_dict() == record["ppo"]
 
 
 @pytest.fixture(scope="module")
@@ -205,7 +227,7 @@ def test_resumed_build_equals_uninterrupted(tmp_path, monkeypatch):
     build_suite(recipe, tmp_path / "a", progress=False, work_dir=tmp_path / "wa")
     with pytest.raises(BuildInterrupted, match="--resume"):
         build_suite(recipe, tmp_path / "b", progress=False, work_dir=tmp_path / "wb", deadline=time.perf_counter())
-    state = json.loads((tmp_path / "wb" / "ppo" / "config.json").read_text())
+    state = json.loads((tmp_path / "wb" / "ppo" / "state" / "config.json").read_text())
     assert 0 < state["updates_done"] < recipe.ppo.num_updates
 
     real, calls = rollout.rollout_returns, []
@@ -236,3 +258,25 @@ def test_resume_refuses_another_recipe(tmp_path):
     other = dataclasses.replace(recipe, oracle_rollouts=7)
     with pytest.raises(ValueError, match="another recipe.*oracle_rollouts"):
         build_suite(other, tmp_path, progress=False, work_dir=tmp_path / "w", resume=True)
+
+
+def test_sac_build_stops_before_a_stage_and_resumes(tmp_path):
+    """A SAC recipe builds through the same stages; stop_before="screen" keeps the trained snapshots (the final
+    checkpoint alone suffices to resume: the trainer state is deleted) and a resume finishes the suite."""
+    sac = SACConfig(total_steps=4 * 12, num_envs=4, gradient_steps=2, hidden=(8, 8), critic_hidden=(8, 8),
+                    batch_size=8, replay_size=48, warmup_steps=8)
+    recipe = dataclasses.replace(_tiny_recipe(), ppo=None, sac=sac, snapshot_every=2)
+    work = tmp_path / "w"
+    with pytest.raises(BuildInterrupted, match="before the screen stage"):
+        build_suite(recipe, tmp_path, progress=False, work_dir=work, stop_before="screen")
+    assert (work / "sac" / "final" / "config.json").exists() and not (work / "screen.json").exists()
+    shutil.rmtree(work / "sac" / "state")
+    with pytest.raises(BuildInterrupted, match="before the dataset stage"):
+        build_suite(recipe, tmp_path, progress=False, work_dir=work, resume=True, stop_before="dataset")
+    assert (work / "oracle.json").exists()
+    suite = build_suite(recipe, tmp_path, progress=False, work_dir=work, resume=True)
+    assert suite.recipe["sac"] == sac.to_dict() and suite.recipe["ppo"] is None
+    assert suite.recipe["ladder"]["train_env_steps"] == 48 and len(suite.recipe["ladder"]["env_steps"]) == 7
+    assert "SAC: 48 env steps" in (tmp_path / "pendulum" / "README.md").read_text()
+    with pytest.raises(ValueError, match="stop_before"):
+        build_suite(recipe, tmp_path, progress=False, work_dir=work, resume=True, stop_before="ppo")

@@ -120,10 +120,11 @@ _MJX_PPO = {
     "walker2d": dataclasses.replace(_LOCOMOTION_PPO, total_steps=366 * 2048 * 20),
 }
 # Standard SAC (256 × 256 ReLU MLPs, batch 256, Adam 3e-4, τ = 0.005, γ = 0.99, UTD 1) with few envs: brax
-# halfcheetah on MJX steps fastest per env step at small batches on a CPU.
+# halfcheetah on MJX steps fastest per env step at small batches on a CPU. Measured on the 2-core CPU (~190 env
+# steps/s): the training return passes 4,000 at 88 k env steps (~8 min); 150 k steps leave a 1.7× margin.
 _MJX_SAC = {
-    "halfcheetah": SACConfig(total_steps=300_000, num_envs=8, gradient_steps=8, hidden=(256, 256),
-                             critic_hidden=(256, 256), activation="relu", batch_size=256, replay_size=300_000,
+    "halfcheetah": SACConfig(total_steps=150_000, num_envs=8, gradient_steps=8, hidden=(256, 256),
+                             critic_hidden=(256, 256), activation="relu", batch_size=256, replay_size=150_000,
                              warmup_steps=5_000),
 }
 _MJX_SNAPSHOT_EVERY = {"hopper": 2, "walker2d": 4, "halfcheetah": 500}
@@ -141,7 +142,7 @@ def default_recipe(task: str, seed: int = 0) -> SuiteRecipe:
     snapshots screened with 64 rollouts, 3 candidates per level plus 4 near the behavior level, oracle with 500
     rollouts, dataset 100k transitions.
     MJX tasks: PPO from `_MJX_PPO` (hopper 10 M steps, walker2d 15 M; 93–123 snapshots), SAC from `_MJX_SAC`
-    (halfcheetah 300 k steps, 8 envs, a snapshot every 4,000 env steps: 76 snapshots), each snapshot screened with
+    (halfcheetah 150 k steps, 8 envs, a snapshot every 4,000 env steps: 38 snapshots), each snapshot screened with
     32 rollouts, 2 candidates per level plus 4 near the behavior level (≤ 26 policies × 200 rollouts × 768 steps
     for the oracle), dataset 1M transitions (like D4RL medium).
     """
