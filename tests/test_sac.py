@@ -10,13 +10,13 @@ import pytest
 from stitch_jax.envs import make_task, rollout_returns
 from stitch_jax.policies.replay import ReplayBuffer
 from stitch_jax.policies.sac import SACConfig, _SAC, train_sac
-from stitch_jax.policies.snapshot_training import TrainingInterrupted
+from stitch_jax.policies.snapshot_training import TrainingInterrupted, _init, _run_chunk
 
 SHORT = SACConfig(total_steps=8 * 750, num_envs=8, gradient_steps=8, hidden=(32, 32), critic_hidden=(32, 32),
                   batch_size=64, replay_size=6000, warmup_steps=800, actor_learning_rate=1e-3,
                   critic_learning_rate=1e-3, alpha_learning_rate=1e-3)
-TINY = SACConfig(total_steps=4 * 12, num_envs=4, gradient_steps=2, hidden=(8, 8), critic_hidden=(8, 8),
-                 batch_size=8, replay_size=20, warmup_steps=8)
+TINY = SACConfig(total_steps=4 * 16, num_envs=4, gradient_steps=2, hidden=(8, 8), critic_hidden=(8, 8),
+                 batch_size=8, replay_size=64, warmup_steps=8, episode_length=5)
 
 
 def test_replay_ring_overwrites_the_oldest_rows():
@@ -71,15 +71,18 @@ def test_time_limits_are_stored_as_non_terminal():
     """Pendulum never terminates: its 5-step episodes end by truncation only, so every stored terminal flag is 0,
     and each stored next observation is the true one: the next row's observation, except after an episode's last
     step, where the env restarted from a reset state."""
-    task = make_task("pendulum")
-    sac = _SAC(task, TINY.replace(episode_length=5, replay_size=48))
-    state, _, ret_sum, n_done = jax.jit(sac.run_updates, static_argnums=1)(sac.init(jax.random.PRNGKey(0)), 12)
-    assert int(n_done) == 4 * 2 and np.isfinite(float(ret_sum))  # 12 steps per env: two whole 5-step episodes each
+    sac = _SAC(make_task("pendulum"), TINY)
+    state, n_done = _init(sac, jax.random.PRNGKey(0)), 0
+    for _ in range(4):  # the chunks of test_resume_equals_uninterrupted (compiled once)
+        state, _, ret_sum, n = _run_chunk(sac, state, 4)
+        n_done += int(n)
+    assert n_done == 4 * 3 and np.isfinite(float(ret_sum))  # 16 steps per env: three whole 5-step episodes each
     replay = jax.tree.map(np.asarray, state.replay)
-    assert int(replay.size) == 48 and not replay.terminal.any()
-    obs, next_obs = replay.obs.reshape(12, 4, -1), replay.next_obs.reshape(12, 4, -1)  # [update, env, S]
+    assert int(replay.size) == 64 and not replay.terminal.any()
+    obs, next_obs = replay.obs.reshape(16, 4, -1), replay.next_obs.reshape(16, 4, -1)  # [update, env, S]
     jump = np.abs(obs[1:] - next_obs[:-1]).max(axis=(1, 2))
-    assert (jump[[0, 1, 2, 3, 5, 6, 7, 8, 10]] == 0).all() and (jump[[4, 9]] > 1e-3).all(), jump
+    ends = np.array([4, 9, 14])
+    assert (np.delete(jump, ends) == 0).all() and (jump[ends] > 1e-3).all(), jump
 
 
 def _run(tmp_path, **kwargs):
@@ -89,7 +92,7 @@ def _run(tmp_path, **kwargs):
 
 def test_resume_equals_uninterrupted(tmp_path):
     want = train_sac(make_task("pendulum"), TINY, jax.random.PRNGKey(3), snapshot_every=4, progress=False)
-    with pytest.raises(TrainingInterrupted, match="update 4/12"):
+    with pytest.raises(TrainingInterrupted, match="update 4/16"):
         _run(tmp_path / "run", deadline=time.perf_counter())
     got = _run(tmp_path / "run")
     again = _run(tmp_path / "run")  # a finished run reloads its final checkpoint and trains no further
@@ -97,7 +100,8 @@ def test_resume_equals_uninterrupted(tmp_path):
         jax.tree.map(np.testing.assert_array_equal, want[:2], result[:2])
         for name in ("update", "env_steps", "mean_return", "episodes"):
             np.testing.assert_array_equal(getattr(want[2], name), getattr(result[2], name))
-    assert want[2].update.tolist() == [0, 4, 8, 12] and want[2].env_steps.tolist() == [0, 16, 32, 48]
+    assert want[2].update.tolist() == [0, 4, 8, 12, 16] and want[2].env_steps.tolist() == [0, 16, 32, 48, 64]
+    assert want[2].episodes.tolist() == [0, 0, 4, 4, 4]  # 5-step episodes end at updates 5, 10, 15
     with pytest.raises(ValueError, match="another run.*sac"):
         train_sac(make_task("pendulum"), TINY.replace(tau=0.01), jax.random.PRNGKey(3), snapshot_every=4,
                   progress=False, checkpoint_dir=tmp_path / "run")

@@ -1,4 +1,4 @@
-"""Policies: Gaussian / tanh-Gaussian MLPs, diffusion policies, scores, behavior cloning, PPO."""
+"""Policies: Gaussian / tanh-Gaussian MLPs, diffusion policies, scores, behavior cloning, PPO, SAC."""
 
 from stitch_jax._lazy import lazy_namespace
 
@@ -9,4 +9,5 @@ __getattr__, __dir__ = lazy_namespace(__name__, {
     "DiffusionPolicy": "diffusion_policy", "train_diffusion_policy": "diffusion_policy",
     "fit_behavior_cloning": "bc",
     "PPOConfig": "ppo", "train_ppo": "ppo",
+    "SACConfig": "sac", "train_sac": "sac",
 })

@@ -32,7 +32,7 @@ from stitch_jax.dict_config import DictConfig
 from stitch_jax.envs.acting import unroll
 from stitch_jax.policies.base import fold_input_normalization
 from stitch_jax.policies.gaussian import ACTIVATIONS, GaussianPolicy, gaussian_entropy, gaussian_log_density
-from stitch_jax.policies.snapshot_training import train_in_chunks
+from stitch_jax.policies.snapshot_training import Trainer, train_in_chunks
 from stitch_jax.progress import ProgressArg
 
 OBS_STD_MIN = 1e-2
@@ -189,13 +189,13 @@ def _gae(rewards, values, next_values, terminal, end, gamma, lam):
     return adv
 
 
-class _PPO:
-    """The pure pieces of one PPO run (static: task, config); a `snapshot_training` trainer."""
+class _PPO(Trainer):
+    """The pure pieces of one PPO run (static: task, config)."""
 
     name = "ppo"
 
     def __init__(self, task, config: PPOConfig):
-        self.task, self.config = task, config
+        super().__init__(task, config)
         self.n_updates, self.steps_per_update = config.num_updates, config.steps_per_update
         self.policy = config.policy(task)
         self.critic = _ValueMLP(config.value_hidden, config.activation)

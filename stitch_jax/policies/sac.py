@@ -31,7 +31,7 @@ from stitch_jax.dict_config import DictConfig
 from stitch_jax.envs.acting import unroll
 from stitch_jax.policies.gaussian import ACTIVATIONS, GaussianPolicy, gaussian_log_density
 from stitch_jax.policies.replay import ReplayBuffer
-from stitch_jax.policies.snapshot_training import train_in_chunks
+from stitch_jax.policies.snapshot_training import Trainer, train_in_chunks
 from stitch_jax.progress import ProgressArg
 
 
@@ -149,13 +149,13 @@ def _log1m_tanh_sq(u):
     return 2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u))
 
 
-class _SAC:
-    """The pure pieces of one SAC run (static: task, config); a `snapshot_training` trainer."""
+class _SAC(Trainer):
+    """The pure pieces of one SAC run (static: task, config)."""
 
     name = "sac"
 
     def __init__(self, task, config: SACConfig):
-        self.task, self.config = task, config
+        super().__init__(task, config)
         self.n_updates, self.steps_per_update = config.num_updates, config.steps_per_update
         self.policy = config.policy(task)
         self.critic = _QMLP(config.critic_hidden, config.activation)

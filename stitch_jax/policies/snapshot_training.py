@@ -1,9 +1,8 @@
 """The resumable training loop shared by PPO and SAC: jitted chunks of updates, a policy snapshot after each.
 
-A trainer (`policies.ppo._PPO`, `policies.sac._SAC`) is duck-typed: `name` and `config` (a DictConfig, recorded in
-checkpoints), `policy` (the GaussianPolicy of its snapshots), `n_updates` and `steps_per_update` (env steps an
-update consumes), `init(key) -> state`, `run_updates(state, n) -> (state', snapshot params, sum of finished
-episode returns, number finished)` (n updates in one `lax.scan`) and `export_policy(state) -> params`.
+A trainer (`policies.ppo._PPO`, `policies.sac._SAC`) is a `Trainer`: the pure pieces of one run, equal and hashed by
+(class, task, config), so that its compiled programs are reused by every run of the same task and config in a
+process (e.g. a resume after an interruption).
 
 Checkpoint directory layout (`checkpoint_dir/`):
   state/   orbax checkpoint of the whole training state, snapshots and log (what a resume continues from)
@@ -13,6 +12,7 @@ Checkpoint directory layout (`checkpoint_dir/`):
 
 from __future__ import annotations
 
+import functools
 import json
 import pathlib
 import time
@@ -46,6 +46,37 @@ class TrainingLog(NamedTuple):
 
 class TrainingInterrupted(Exception):
     """Training stopped at its `deadline` after saving its state: call again with the same arguments."""
+
+
+class Trainer:
+    """Base of the trainers run by `train_in_chunks` (static: `task`, `config`).
+
+    Subclasses set `name` (recorded in checkpoints), `policy` (the GaussianPolicy of the snapshots), `n_updates`
+    and `steps_per_update` (env steps one update consumes), and define `init(key) -> state`,
+    `run_updates(state, n) -> (state', snapshot params, sum of finished episode returns, number finished)` (n
+    updates in one `lax.scan`) and `export_policy(state) -> params`; `config` is a DictConfig.
+    """
+
+    name: str
+
+    def __init__(self, task, config):
+        self.task, self.config = task, config
+
+    def __eq__(self, other):
+        return type(other) is type(self) and (self.task, self.config) == (other.task, other.config)
+
+    def __hash__(self):
+        return hash((type(self), self.task, self.config))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _init(trainer: Trainer, key):
+    return trainer.init(key)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 2))
+def _run_chunk(trainer: Trainer, state, n: int):
+    return trainer.run_updates(state, n)
 
 
 def _state_config(trainer, snapshot_every: int, n_snapshots: int, done: int) -> dict:
@@ -125,13 +156,12 @@ def train_in_chunks(trainer, key, snapshot_every: int | None = None, progress: P
     path = None if checkpoint_dir is None else pathlib.Path(checkpoint_dir)
     restored = None if path is None else _load(path, trainer, snapshot_every, key)
     if restored is None:
-        state = jax.jit(trainer.init)(key)
+        state = _init(trainer, key)
         snapshots = [trainer.export_policy(state)]
         records = [(0, 0, float("nan"), 0, 0.0)]
         done, final = 0, False
     else:
         state, snapshots, records, done, final = restored
-    run_chunk = jax.jit(trainer.run_updates, static_argnums=1)
     elapsed = records[-1][4]
     stopped = final or (elapsed > max_seconds if max_seconds is not None and done else False)
     start, last_save = time.perf_counter() - elapsed, time.perf_counter()
@@ -139,7 +169,7 @@ def train_in_chunks(trainer, key, snapshot_every: int | None = None, progress: P
                    desc=f"{trainer.name} {trainer.task.name}", formats={"ret": "{:.1f}", **(formats or {})},
                    unit_scale=True)
     for n in chunks[len(snapshots) - 1:] if not stopped else []:
-        state, snap, ret_sum, n_done = run_chunk(state, n)
+        state, snap, ret_sum, n_done = _run_chunk(trainer, state, n)
         ret_sum, n_done = float(ret_sum), int(n_done)
         done += n
         mean_ret = ret_sum / n_done if n_done else float("nan")

@@ -142,7 +142,7 @@ def default_recipe(task: str, seed: int = 0) -> SuiteRecipe:
     snapshots screened with 64 rollouts, 3 candidates per level plus 4 near the behavior level, oracle with 500
     rollouts, dataset 100k transitions.
     MJX tasks: PPO from `_MJX_PPO` (hopper 10 M steps, walker2d 15 M; 93–123 snapshots), SAC from `_MJX_SAC`
-    (halfcheetah 150 k steps, 8 envs, a snapshot every 4,000 env steps: 38 snapshots), each snapshot screened with
+    (halfcheetah 150 k steps, 8 envs, a snapshot every 4,000 env steps: 39 snapshots), each snapshot screened with
     32 rollouts, 2 candidates per level plus 4 near the behavior level (≤ 26 policies × 200 rollouts × 768 steps
     for the oracle), dataset 1M transitions (like D4RL medium).
     """
