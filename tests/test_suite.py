@@ -263,9 +263,9 @@ def test_resume_refuses_another_recipe(tmp_path):
 def test_sac_build_stops_before_a_stage_and_resumes(tmp_path):
     """A SAC recipe builds through the same stages; stop_before="screen" keeps the trained snapshots (the final
     checkpoint alone suffices to resume: the trainer state is deleted) and a resume finishes the suite."""
-    sac = SACConfig(total_steps=4 * 16, num_envs=4, gradient_steps=2, hidden=(8, 8), critic_hidden=(8, 8),
-                    batch_size=8, replay_size=64, warmup_steps=8)
-    recipe = dataclasses.replace(_tiny_recipe(), ppo=None, sac=sac, snapshot_every=2)
+    sac = SACConfig(total_steps=4 * 12, num_envs=4, gradient_steps=2, hidden=(8, 8), critic_hidden=(8, 8),
+                    activation="tanh", batch_size=8, replay_size=48, warmup_steps=8)
+    recipe = dataclasses.replace(_tiny_recipe(), ppo=None, sac=sac, snapshot_every=2)  # the PPO build's 7 policies
     work = tmp_path / "w"
     with pytest.raises(BuildInterrupted, match="before the screen stage"):
         build_suite(recipe, tmp_path, progress=False, work_dir=work, stop_before="screen")
@@ -276,7 +276,18 @@ def test_sac_build_stops_before_a_stage_and_resumes(tmp_path):
     assert (work / "oracle.json").exists()
     suite = build_suite(recipe, tmp_path, progress=False, work_dir=work, resume=True)
     assert suite.recipe["sac"] == sac.to_dict() and suite.recipe["ppo"] is None
-    assert suite.recipe["ladder"]["train_env_steps"] == 64 and len(suite.recipe["ladder"]["env_steps"]) == 9
-    assert "SAC: 64 env steps" in (tmp_path / "pendulum" / "README.md").read_text()
+    assert suite.recipe["ladder"]["train_env_steps"] == 48 and len(suite.recipe["ladder"]["env_steps"]) == 7
+    assert "SAC: 48 env steps" in (tmp_path / "pendulum" / "README.md").read_text()
     with pytest.raises(ValueError, match="stop_before"):
         build_suite(recipe, tmp_path, progress=False, work_dir=work, resume=True, stop_before="ppo")
+
+
+def test_suite_command_line_overrides_the_recipes_trainer():
+    from stitch_jax import cli
+
+    args = cli.build_parser().parse_args(["suite", "--task", "halfcheetah", "--total-steps", "80000", "--num-envs",
+                                          "4", "--stop-before", "screen"])
+    recipe = cli.recipe_from_args(args)
+    assert recipe.trainer == "sac" and (recipe.sac.total_steps, recipe.sac.num_envs) == (80_000, 4)
+    assert recipe.sac.gradient_steps == default_recipe("halfcheetah").sac.gradient_steps
+    assert args.stop_before == "screen"

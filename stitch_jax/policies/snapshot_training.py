@@ -127,7 +127,7 @@ def _load(path: pathlib.Path, trainer, snapshot_every: int, key):
 
 def train_in_chunks(trainer, key, snapshot_every: int | None = None, progress: ProgressArg = True,
                     max_seconds: float | None = None, max_updates: int | None = None, *, checkpoint_dir=None,
-                    checkpoint_every_s: float = 60.0, deadline: float | None = None, formats: dict | None = None):
+                    checkpoint_every_s: float = 60.0, deadline: float | None = None):
     """Run `trainer` with snapshots, checkpoints and resume; the contract of `train_ppo` / `train_sac`.
 
     Snapshots are taken at update 0 (the initial policy) and after every `snapshot_every` updates (default: 20
@@ -166,8 +166,7 @@ def train_in_chunks(trainer, key, snapshot_every: int | None = None, progress: P
     stopped = final or (elapsed > max_seconds if max_seconds is not None and done else False)
     start, last_save = time.perf_counter() - elapsed, time.perf_counter()
     bar = Progress(progress, total=n_run * per_update, initial=done * per_update, unit="step",
-                   desc=f"{trainer.name} {trainer.task.name}", formats={"ret": "{:.1f}", **(formats or {})},
-                   unit_scale=True)
+                   desc=f"{trainer.name} {trainer.task.name}", formats={"ret": "{:.1f}"}, unit_scale=True)
     for n in chunks[len(snapshots) - 1:] if not stopped else []:
         state, snap, ret_sum, n_done = _run_chunk(trainer, state, n)
         ret_sum, n_done = float(ret_sum), int(n_done)

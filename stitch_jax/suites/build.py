@@ -231,7 +231,7 @@ def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = Tru
     policy = recipe.training.policy(task)
     work = _Work(pathlib.Path(work_dir or pathlib.Path(DEFAULT_WORK_ROOT) / recipe.task), recipe, resume)
 
-    def check_deadline(stage: str):
+    def check_stop(stage: str):
         if stop_before is not None and STAGES.index(stage) >= STAGES.index(stop_before):
             raise BuildInterrupted(f"suite {recipe.task}: stopped before the {stage} stage (stop_before="
                                    f"{stop_before!r}); state in {work.path}, continue with --resume")
@@ -255,7 +255,7 @@ def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = Tru
 
     screen = work.read("screen")
     if screen is None:
-        check_deadline("screen")
+        check_stop("screen")
         screen = np.asarray(work.timed("screen", rollout_returns, task, policy, snapshots,
                                        stream_key(recipe.seed, "screen"), recipe.screen_rollouts, horizon=horizon,
                                        gamma=gamma), np.float64).mean(1).tolist()
@@ -266,7 +266,7 @@ def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = Tru
 
     stage = work.read("oracle")
     if stage is None:
-        check_deadline("oracle")
+        check_stop("oracle")
         returns = work.timed("oracle", rollout_returns, task, policy, _take(snapshots, candidates),
                              stream_key(recipe.seed, "oracle"), recipe.oracle_rollouts, horizon=horizon, gamma=gamma)
         mean, se = _mean_se(returns)
@@ -282,7 +282,7 @@ def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = Tru
               "horizon": horizon, "gamma": gamma, "behavior_mean": float(mean[b_pos]),
               "behavior_se": float(se[b_pos]), "snapshots": ladder_idx.tolist(), "behavior_snapshot": behavior_idx}
 
-    check_deadline("dataset")
+    check_stop("dataset")
     data = work.timed("dataset", make_dataset, task, policy, behavior_params, recipe.dataset_transitions,
                       stream_key(recipe.seed, "dataset"))
     norm = Normalizer.for_transitions(data)
