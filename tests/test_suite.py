@@ -291,3 +291,15 @@ def test_suite_command_line_overrides_the_recipes_trainer():
     assert recipe.trainer == "sac" and (recipe.sac.total_steps, recipe.sac.num_envs) == (80_000, 4)
     assert recipe.sac.gradient_steps == default_recipe("halfcheetah").sac.gradient_steps
     assert args.stop_before == "screen"
+
+
+def test_readme_names_the_device_of_every_stage():
+    """One device for every stage reads "Built on X"; a build resumed elsewhere names each stage's device, and a
+    stage timed before devices were recorded says so."""
+    from stitch_jax.suites.build import built_on
+
+    timings = {"sac": 830.0, "screen": 20.0, "oracle": 25.0}
+    assert built_on(timings, {k: ["cpu (2 cores)"] for k in timings}) == "Built on cpu (2 cores)"
+    mixed = built_on(timings, {"sac": ["cpu (2 cores)"], "screen": ["cpu (2 cores)", "NVIDIA H100 80GB HBM3"]})
+    assert mixed == ("Built on: sac on cpu (2 cores); screen on cpu (2 cores) + NVIDIA H100 80GB HBM3; "
+                     "oracle on unrecorded")

@@ -89,7 +89,7 @@ def behavior_offset(oracle: dict, fraction: float) -> float:
     return abs(oracle["behavior_mean"] - (lo + fraction * (hi - lo))) / (hi - lo)
 
 
-def _readme(task: str, recipe: SuiteRecipe, oracle: dict, ladder: dict, timings: dict, device: str) -> str:
+def _readme(task: str, recipe: SuiteRecipe, oracle: dict, ladder: dict, timings: dict, devices: dict) -> str:
     best = max((r for r in ladder["train_return"] if r is not None), default=float("nan"))
     trainer = recipe.trainer.upper()
     rows = [f"# Suite `{task}`", "",
@@ -119,7 +119,7 @@ def _readme(task: str, recipe: SuiteRecipe, oracle: dict, ladder: dict, timings:
              f"dataset (not stored) is regenerated with `load_suite(task).dataset()` "
              f"({recipe.dataset_transitions:,} transitions).", "",
              "![ladder](ladder.png) ![training curve](training_curve.png)", "",
-             f"Built on {device}. Build wall times (s, summed over resumed runs): "
+             f"{built_on(timings, devices)}. Build wall times (s, summed over resumed runs): "
              + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), ""]
     return "\n".join(rows)
 
@@ -190,6 +190,7 @@ class _Work:
             raise ValueError(f"cannot resume: the build state in {path} belongs to another recipe (differs in "
                              f"{diff}); build without --resume to start over")
         self.timings = self.read("timings") or {}
+        self.devices = self.read("devices") or {}
 
     def read(self, name: str):
         f = self.path / f"{name}.json"
@@ -201,12 +202,31 @@ class _Work:
         tmp.replace(self.path / f"{name}.json")
 
     def timed(self, name: str, fn, *args, **kwargs):
+        """Run one stage, adding its wall time to `timings` and this machine's device to the stage's `devices`."""
         t0 = time.perf_counter()
         try:
             return jax.block_until_ready(fn(*args, **kwargs))
         finally:
             self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
             self.write("timings", self.timings)
+            if device_name() not in self.devices.setdefault(name, []):
+                self.devices[name].append(device_name())
+            self.write("devices", self.devices)
+
+
+def device_name() -> str:
+    """This process's first JAX device, e.g. "NVIDIA H100 80GB HBM3" or "cpu (2 cores)"."""
+    device = str(jax.devices()[0].device_kind)
+    return f"{device} ({os.cpu_count()} cores)" if jax.default_backend() == "cpu" else device
+
+
+def built_on(timings: dict, devices: dict) -> str:
+    """README phrase naming where each stage ran: one device for all, else per stage ("unrecorded" for a stage
+    timed before devices were recorded)."""
+    per_stage = {name: " + ".join(devices.get(name, [])) or "unrecorded" for name in timings}
+    if len(set(per_stage.values())) == 1:
+        return f"Built on {next(iter(per_stage.values()))}"
+    return "Built on: " + "; ".join(f"{name} on {where}" for name, where in per_stage.items())
 
 
 def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = True, *, work_dir=None,
@@ -299,11 +319,9 @@ def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = Tru
               "train_return": [_json_float(x) for x in log.mean_return], "train_episodes": log.episodes.tolist(),
               "train_wall_s": log.wall_s.tolist()}
     spec = policy_spec(policy)
-    device = str(jax.devices()[0].device_kind)
-    device = f"{device} ({os.cpu_count()} cores)" if jax.default_backend() == "cpu" else device
     record = {**recipe.to_dict(), "policy": spec, "ladder": ladder, "timings_s": dict(work.timings),
               "streams": dict(STREAMS), "jax_version": jax.__version__, "backend": jax.default_backend(),
-              "device": device}
+              "device": device_name(), "stage_devices": dict(work.devices)}
     out = pathlib.Path(out_root) / recipe.task
     out.mkdir(parents=True, exist_ok=True)
     checkpoint.save(out / "policies", target_params, {"policy": spec, "snapshots": ladder_idx.tolist()})
@@ -311,6 +329,6 @@ def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = Tru
     (out / "oracle.json").write_text(json.dumps(oracle, indent=2))
     (out / "normalizer.json").write_text(json.dumps(normalizer, indent=2))
     (out / "recipe.json").write_text(json.dumps(record, indent=2))
-    (out / "README.md").write_text(_readme(recipe.task, recipe, oracle, ladder, work.timings, device))
+    (out / "README.md").write_text(_readme(recipe.task, recipe, oracle, ladder, work.timings, work.devices))
     _figures(out, recipe.task, recipe.trainer.upper(), oracle, ladder)
     return load_suite(recipe.task, out_root)
