@@ -21,18 +21,16 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, NamedTuple
 
-import flax.linen as nn
 import flax.struct
 import jax
 import jax.numpy as jnp
 import optax
 
 from stitch_jax.checks import check_float, positive_int
-from stitch_jax.dict_config import DictConfig
 from stitch_jax.envs.acting import unroll
 from stitch_jax.policies.base import fold_input_normalization
-from stitch_jax.policies.gaussian import ACTIVATIONS, GaussianPolicy, gaussian_entropy, gaussian_log_density
-from stitch_jax.policies.snapshot_training import Trainer, train_in_chunks
+from stitch_jax.policies.gaussian import ACTIVATIONS, gaussian_entropy, gaussian_log_density
+from stitch_jax.policies.snapshot_training import ScalarMLP, Trainer, TrainerConfig, train_in_chunks
 from stitch_jax.progress import ProgressArg
 
 OBS_STD_MIN = 1e-2
@@ -40,7 +38,7 @@ OBS_STD_MIN = 1e-2
 
 
 @dataclasses.dataclass(frozen=True)
-class PPOConfig(DictConfig):
+class PPOConfig(TrainerConfig):
     """PPO hyper-parameters. One update consumes `num_envs * unroll_length` env steps.
 
     `episode_length=None` uses the task's `max_episode_steps`. `anneal_lr` decays the learning rate linearly to 0
@@ -109,25 +107,6 @@ class PPOConfig(DictConfig):
     def steps_per_update(self) -> int:
         return self.num_envs * self.unroll_length
 
-    @property
-    def num_updates(self) -> int:
-        return self.total_steps // self.steps_per_update
-
-    def policy(self, task) -> GaussianPolicy:
-        """The actor (and every snapshot's) policy object for `task`."""
-        return GaussianPolicy(task.obs_dim, task.act_dim, hidden=self.hidden, squash="tanh",
-                              activation=self.activation)
-
-
-class _ValueMLP(nn.Module):
-    hidden: tuple[int, ...]
-    activation: str
-
-    @nn.compact
-    def __call__(self, x):
-        for h in self.hidden:
-            x = ACTIVATIONS[self.activation](nn.Dense(h)(x))
-        return nn.Dense(1)(x)[..., 0]
 
 
 @flax.struct.dataclass
@@ -198,7 +177,7 @@ class _PPO(Trainer):
         super().__init__(task, config)
         self.n_updates, self.steps_per_update = config.num_updates, config.steps_per_update
         self.policy = config.policy(task)
-        self.critic = _ValueMLP(config.value_hidden, config.activation)
+        self.critic = ScalarMLP(config.value_hidden, config.activation)
         self.episode_length = int(config.episode_length or task.max_episode_steps)
         n_sgd = config.num_updates * config.num_epochs * config.num_minibatches
         lr = optax.linear_schedule(config.learning_rate, 0.0, n_sgd) if config.anneal_lr else config.learning_rate

@@ -20,23 +20,21 @@ import dataclasses
 import math
 from typing import Any
 
-import flax.linen as nn
 import flax.struct
 import jax
 import jax.numpy as jnp
 import optax
 
 from stitch_jax.checks import check_float, positive_int
-from stitch_jax.dict_config import DictConfig
 from stitch_jax.envs.acting import unroll
-from stitch_jax.policies.gaussian import ACTIVATIONS, GaussianPolicy, gaussian_log_density
+from stitch_jax.policies.gaussian import ACTIVATIONS, gaussian_log_density
 from stitch_jax.policies.replay import ReplayBuffer
-from stitch_jax.policies.snapshot_training import Trainer, train_in_chunks
+from stitch_jax.policies.snapshot_training import ScalarMLP, Trainer, TrainerConfig, train_in_chunks
 from stitch_jax.progress import ProgressArg
 
 
 @dataclasses.dataclass(frozen=True)
-class SACConfig(DictConfig):
+class SACConfig(TrainerConfig):
     """SAC hyper-parameters. One update consumes `num_envs` env steps and takes `gradient_steps` gradient steps.
 
     `episode_length=None` uses the task's `max_episode_steps`. `reward_scale` multiplies rewards in the critic's
@@ -99,26 +97,6 @@ class SACConfig(DictConfig):
     def steps_per_update(self) -> int:
         return self.num_envs
 
-    @property
-    def num_updates(self) -> int:
-        return self.total_steps // self.num_envs
-
-    def policy(self, task) -> GaussianPolicy:
-        """The actor (and every snapshot's) policy object for `task`."""
-        return GaussianPolicy(task.obs_dim, task.act_dim, hidden=self.hidden, squash="tanh",
-                              activation=self.activation)
-
-
-class _QMLP(nn.Module):
-    hidden: tuple[int, ...]
-    activation: str
-
-    @nn.compact
-    def __call__(self, obs, act):
-        x = jnp.concatenate([obs, act], axis=-1)
-        for h in self.hidden:
-            x = ACTIVATIONS[self.activation](nn.Dense(h)(x))
-        return nn.Dense(1)(x)[..., 0]
 
 
 @flax.struct.dataclass
@@ -158,7 +136,7 @@ class _SAC(Trainer):
         super().__init__(task, config)
         self.n_updates, self.steps_per_update = config.num_updates, config.steps_per_update
         self.policy = config.policy(task)
-        self.critic = _QMLP(config.critic_hidden, config.activation)
+        self.critic = ScalarMLP(config.critic_hidden, config.activation)
         self.episode_length = int(config.episode_length or task.max_episode_steps)
         self.target_entropy = -float(task.act_dim)
         self.actor_opt = optax.adam(config.actor_learning_rate)
@@ -173,14 +151,15 @@ class _SAC(Trainer):
 
     def q_values(self, critic, obs, act):
         """Twin Q values `[2, ...]` of obs `[..., S]`, act `[..., A]`."""
-        return jax.vmap(self.critic.apply, in_axes=(0, None, None))(critic, obs, act)
+        x = jnp.concatenate([obs, act], axis=-1)
+        return jax.vmap(self.critic.apply, in_axes=(0, None))(critic, x)
 
     def init(self, key) -> _State:
         k_actor, k_critic, k_env, k_fresh, k_run = jax.random.split(key, 5)
         task, n = self.task, self.config.num_envs
         actor = self.policy.init(k_actor)
-        zeros_obs, zeros_act = jnp.zeros((task.obs_dim,), jnp.float32), jnp.zeros((task.act_dim,), jnp.float32)
-        critic = jax.vmap(lambda k: self.critic.init(k, zeros_obs, zeros_act))(jax.random.split(k_critic, 2))
+        zeros = jnp.zeros((task.obs_dim + task.act_dim,), jnp.float32)
+        critic = jax.vmap(lambda k: self.critic.init(k, zeros))(jax.random.split(k_critic, 2))
         log_alpha = jnp.log(jnp.float32(self.config.init_alpha))
         learner = _Learner(actor, critic, critic, log_alpha, self.actor_opt.init(actor), self.critic_opt.init(critic),
                            self.alpha_opt.init(log_alpha))

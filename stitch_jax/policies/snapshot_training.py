@@ -1,4 +1,5 @@
-"""The resumable training loop shared by PPO and SAC: jitted chunks of updates, a policy snapshot after each.
+"""The resumable training loop shared by PPO and SAC: jitted chunks of updates, a policy snapshot after each; and
+the pieces their configs and networks share (`TrainerConfig`, `ScalarMLP`).
 
 A trainer (`policies.ppo._PPO`, `policies.sac._SAC`) is a `Trainer`: the pure pieces of one run, equal and hashed by
 (class, task, config), so that its compiled programs are reused by every run of the same task and config in a
@@ -18,11 +19,14 @@ import pathlib
 import time
 from typing import NamedTuple
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from stitch_jax.checks import positive_int
+from stitch_jax.dict_config import DictConfig
+from stitch_jax.policies.gaussian import ACTIVATIONS, GaussianPolicy
 from stitch_jax.progress import Progress, ProgressArg
 
 STATE_VERSION = 1
@@ -42,6 +46,33 @@ class TrainingLog(NamedTuple):
     mean_return: np.ndarray
     episodes: np.ndarray
     wall_s: np.ndarray
+
+
+class TrainerConfig(DictConfig):
+    """Base of PPOConfig and SACConfig, which define `total_steps`, `hidden`, `activation` and `steps_per_update`
+    (env steps one update consumes)."""
+
+    @property
+    def num_updates(self) -> int:
+        return self.total_steps // self.steps_per_update
+
+    def policy(self, task) -> GaussianPolicy:
+        """The actor (and every snapshot's) policy object for `task`."""
+        return GaussianPolicy(task.obs_dim, task.act_dim, hidden=self.hidden, squash="tanh",
+                              activation=self.activation)
+
+
+class ScalarMLP(nn.Module):
+    """MLP `[..., D]` -> `[...]`: PPO's value function, each of SAC's twin Q functions (on concat(obs, act))."""
+
+    hidden: tuple[int, ...]
+    activation: str
+
+    @nn.compact
+    def __call__(self, x):
+        for h in self.hidden:
+            x = ACTIVATIONS[self.activation](nn.Dense(h)(x))
+        return nn.Dense(1)(x)[..., 0]
 
 
 class TrainingInterrupted(Exception):
