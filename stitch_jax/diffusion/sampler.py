@@ -98,6 +98,17 @@ class SamplerConfig(DictConfig):
             d["x0_bounds"] = np.asarray(d["x0_bounds"], np.float32)
         return super().from_dict(d)
 
+    def check_bounds(self, transition_dim: int) -> None:
+        """With `clip_denoised`, ValueError unless `x0_bounds` is given with shape (2, transition_dim = S+A)."""
+        if not self.clip_denoised:
+            return
+        if self.x0_bounds is None:
+            raise ValueError(f"SamplerConfig.clip_denoised needs x0_bounds of shape (2, {transition_dim}) (raw units; "
+                             "StitchOPE.fit fills them in from the dataset)")
+        if tuple(jnp.shape(self.x0_bounds)) != (2, transition_dim):
+            raise ValueError(f"SamplerConfig.x0_bounds must have shape (2, {transition_dim}) (lower, upper per S+A "
+                             f"column), got {tuple(jnp.shape(self.x0_bounds))}")
+
     def n_steps(self, n_diffusion_steps: int) -> int:
         """Denoiser calls per chunk for a model of D = `n_diffusion_steps` training steps; ValueError if K > D."""
         if self.steps is None:
@@ -161,12 +172,7 @@ def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score |
     normalizer = diffusion.normalizer
     x0_clip = None
     if sampler.clip_denoised:
-        if sampler.x0_bounds is None:
-            raise ValueError("SamplerConfig.clip_denoised needs x0_bounds [2, S+A] (raw units; StitchOPE.fit fills "
-                             "them in from the dataset)")
-        if tuple(jnp.shape(sampler.x0_bounds)) != (2, S + A):
-            raise ValueError(f"SamplerConfig.x0_bounds must have shape (2, {S + A}) (lower, upper over S+A = "
-                             f"{S} + {A} columns), got {tuple(jnp.shape(sampler.x0_bounds))}")
+        sampler.check_bounds(S + A)
         x0_clip = normalizer.normalize(jnp.asarray(sampler.x0_bounds, jnp.float32))
     cond = normalizer.take(0, S).normalize(cond_states)
     model, params, schedule = diffusion.model, diffusion.params, diffusion.schedule

@@ -91,11 +91,7 @@ class StitchOPE(BatchedEstimator):
         if not isinstance(self.sampler, SamplerConfig):
             raise TypeError(f"sampler must be a SamplerConfig, got {type(self.sampler).__name__}")
         self.sampler.n_steps(diffusion.config.n_diffusion_steps)
-        if self.sampler.clip_denoised and (self.sampler.x0_bounds is None
-                                           or tuple(np.shape(self.sampler.x0_bounds)) != (2, S + A)):
-            raise ValueError(f"sampler.clip_denoised needs x0_bounds of shape (2, {S + A}) (StitchOPE.fit fills them "
-                             f"in from the dataset), got "
-                             f"{None if self.sampler.x0_bounds is None else np.shape(self.sampler.x0_bounds)}")
+        self.sampler.check_bounds(S + A)
         for who, policy in (("target_policy", target_policy), ("behavior policy", behavior and behavior[0])):
             if policy is not None and (policy.obs_dim, policy.act_dim) != (S, A):
                 raise ValueError(f"{who} has obs_dim/act_dim {(policy.obs_dim, policy.act_dim)}, the diffusion "
