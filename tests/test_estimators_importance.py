@@ -116,7 +116,7 @@ def test_episode_log_prob_in_batches_equals_the_whole_array(logged, monkeypatch)
 
     data, (policy, params) = logged
     episodes = logged_episodes(data, 20)
-    whole = policy.log_prob(params, episodes.observations, episodes.actions)
+    whole = np.where(episodes.mask > 0, policy.log_prob(params, episodes.observations, episodes.actions), 0.0)
     pdis = PDIS.fit(data, POLICY, jax.random.PRNGKey(1), task=TASK, behavior=(policy, params), horizon=20)
     reference = pdis.estimate(TARGETS, jax.random.PRNGKey(2), trials=2)
     monkeypatch.setattr(logged_module, "EPISODE_BATCH", 7)

@@ -68,8 +68,7 @@ class DR(BatchedEstimator):
         behavior_policy, behavior_params = resolve_behavior(transitions, behavior, as_prng_key(key),
                                                             progress=progress, bc_kwargs=bc_kwargs)
         episodes = logged_episodes(transitions, horizon)
-        behavior_log_prob = jnp.where(episodes.mask > 0, episode_log_prob(behavior_policy, behavior_params, episodes),
-                                      0.0)
+        behavior_log_prob = episode_log_prob(behavior_policy, behavior_params, episodes)
         return cls(CriticData.from_transitions(transitions), episodes, behavior_log_prob, target_policy, config,
                    gamma=gamma, log_ratio_clip=log_ratio_clip, n_action_samples=n_action_samples, resample=resample)
 

@@ -88,17 +88,18 @@ def resample_indices(key, n: int, resample: bool) -> jax.Array:
 
 EPISODE_BATCH = 256
 """Episodes whose policy densities are computed at once (a `lax.map` over batches of them): it bounds the policy
-network's intermediates to [trials·P, 256, T, hidden] instead of [trials·P, E, T, hidden] (148 GB on the hopper
+network's intermediates to [trials·P, 256, T, hidden] instead of [trials·P, E, T, hidden] (148 GiB on the hopper
 suite's 11,360 episodes × 10 targets × 5 trials); the values do not depend on it."""
 
 
 def episode_log_prob(policy, params, episodes: LoggedEpisodes) -> jax.Array:
-    """log π(a_t|s_t) `[E, T]` on every row (padding included), `EPISODE_BATCH` episodes at a time."""
+    """log π(a_t|s_t) `[E, T]` (0 on padding), `EPISODE_BATCH` episodes at a time."""
     def rows_log_prob(rows):
         return policy.log_prob(params, *rows)
 
-    return jax.lax.map(rows_log_prob, (episodes.observations, episodes.actions),
-                       batch_size=min(EPISODE_BATCH, episodes.n_episodes))
+    log_prob = jax.lax.map(rows_log_prob, (episodes.observations, episodes.actions),
+                           batch_size=min(EPISODE_BATCH, episodes.n_episodes))
+    return jnp.where(episodes.mask > 0, log_prob, 0.0)
 
 
 def log_ratios(target_policy, target_params, behavior_log_prob, episodes: LoggedEpisodes, clip) -> jax.Array:
