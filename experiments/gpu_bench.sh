@@ -5,9 +5,8 @@
 # Each benchmark writes its JSON (and log) under OUT as it goes, so a run cut short keeps what finished.
 set -u
 out=${1:?usage: gpu_bench.sh OUT_DIR}
-python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .gpu-wheels/*.whl >/dev/null 2>&1
-export PYTHONPATH=.:/tmp/site PYTHONUNBUFFERED=1
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/device.txt"
+source "$(dirname "$0")/gpu_env.sh"
+gpu_name | tee "$out/device.txt"
 python3 -c "import jax, flax, optax; print('jax', jax.__version__, 'flax', flax.__version__, 'optax', optax.__version__, jax.devices())" | tee -a "$out/device.txt"
 date -u +%Y-%m-%dT%H:%M:%SZ | tee -a "$out/device.txt"
 timeout "${TRAIN_S:-170}" python3 experiments/bench_train.py --conv einsum lax --batch 128 1024 --repeats 3 \

@@ -6,9 +6,8 @@
 # runs/benchmark/<task> in case a phase was cut short: unpack at the repo root) and OUT/log_<task>.txt.
 set -u
 out=${1:?usage: gpu_benchmark.sh OUT SECONDS task [phases]}; budget=${2:?}; task=${3:?}; phases=${4:-}
-python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .gpu-wheels/*.whl >/dev/null 2>&1
-export PYTHONPATH=.:/tmp/site PYTHONUNBUFFERED=1
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/device_$task.txt"
+source "$(dirname "$0")/gpu_env.sh"
+gpu_name | tee "$out/device_$task.txt"
 timeout -k 15 --signal=INT $(( budget + 20 )) python3 experiments/benchmark.py --task "$task" --deadline-s "$budget" \
   ${phases:+--phases "$phases"} ${BENCH_ARGS:-} > "$out/log_$task.txt" 2>&1
 echo "benchmark rc=$?"

@@ -7,9 +7,8 @@
 # machine). Each task's log is OUT/log_<task>.txt.
 set -u
 out=${1:?usage: gpu_suites.sh OUT SECONDS task...}; budget=${2:?}; shift 2
-python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .gpu-wheels/*.whl >/dev/null 2>&1
-export PYTHONPATH=.:/tmp/site PYTHONUNBUFFERED=1
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+source "$(dirname "$0")/gpu_env.sh"
+gpu_name
 start=$(date +%s)
 for t in "$@"; do
   if [ ! -d "runs/suite-build/$t" ] && [ -f ".gpu-state/$t.tgz" ]; then

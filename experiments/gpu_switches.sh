@@ -7,9 +7,8 @@
 # OUT/switches_<task>.md (one row per setting).
 set -u
 out=${1:?usage: gpu_switches.sh OUT SECONDS task [seed]}; budget=${2:?}; task=${3:?}; seed=${4:-1}
-python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .gpu-wheels/*.whl >/dev/null 2>&1
-export PYTHONPATH=.:/tmp/site PYTHONUNBUFFERED=1
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/device_$task.txt"
+source "$(dirname "$0")/gpu_env.sh"
+gpu_name | tee "$out/device_$task.txt"
 root="runs/switches/$task"; denoiser="$root/default/stitch/denoiser"; end=$(( SECONDS + budget ))
 settings=(
   "default|"

@@ -209,8 +209,9 @@ class _Work:
         finally:
             self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
             self.write("timings", self.timings)
-            if device_name() not in self.devices.setdefault(name, []):
-                self.devices[name].append(device_name())
+            stage_devices, device = self.devices.setdefault(name, []), device_name()
+            if device not in stage_devices:
+                stage_devices.append(device)
             self.write("devices", self.devices)
 
 
