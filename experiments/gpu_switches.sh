@@ -13,10 +13,10 @@ root="runs/switches/$task"; denoiser="$root/default/stitch/denoiser"; end=$(( SE
 settings=(
   "default|"
   "clip_denoised|--set fit.stitch.sampler={\"clip_denoised\":true}"
-  "score_in_clip|--set fit.stitch.guidance.score_in_clip=true"
   "clip_denoised+score_in_clip|--set fit.stitch.sampler={\"clip_denoised\":true} --set fit.stitch.guidance.score_in_clip=true"
-  "reconstruction_0.3+score_in_clip|--set fit.stitch.guidance.reconstruction_scale=0.3 --set fit.stitch.guidance.score_in_clip=true"
   "unguided|--set fit.stitch.guidance.k_guide=0"
+  "score_in_clip|--set fit.stitch.guidance.score_in_clip=true"
+  "reconstruction_0.3+score_in_clip|--set fit.stitch.guidance.reconstruction_scale=0.3 --set fit.stitch.guidance.score_in_clip=true"
 )
 for entry in "${settings[@]}"; do
   name=${entry%%|*}; args=${entry#*|}; left=$(( end - SECONDS ))
