@@ -24,6 +24,18 @@ def _train(args) -> None:
                            task_data=lambda task: load_suite(task).dataset())
 
 
+def _export_denoiser(args) -> None:
+    from stitch_jax import checkpoint
+    from stitch_jax.diffusion.train import export_trained_diffusion, latest_checkpoint, load_trained_diffusion
+
+    latest = latest_checkpoint(args.run_dir)
+    if latest is None:
+        raise SystemExit(f"export-denoiser: no training checkpoint under {args.run_dir}")
+    step = int(checkpoint.restore(latest)[1]["step"])
+    path = export_trained_diffusion(load_trained_diffusion(args.run_dir), args.out, step=step)
+    print(f"exported the EMA model of {latest} (step {step}) to {path}")
+
+
 def add_suite_arguments(parser: argparse.ArgumentParser) -> None:
     """`--task` (required), `--out`, `--seed`, resume controls and size overrides of the default recipe."""
     from stitch_jax.envs.registry import TASKS
@@ -175,6 +187,12 @@ def build_parser() -> argparse.ArgumentParser:
                        help="experiments/configs/<name>.json (relative paths also resolve in the checkout)")
     train.add_argument("--run-dir", required=True, help="directory for checkpoints and logs")
     train.set_defaults(func=_train)
+
+    export = sub.add_parser("export-denoiser", help="write a trained denoiser's EMA model alone (for sampling; "
+                                                    "loads like its run directory, cannot resume training)")
+    export.add_argument("run_dir", help="training run directory (its latest checkpoint is exported)")
+    export.add_argument("out", help="directory to create; the model goes to OUT/model/")
+    export.set_defaults(func=_export_denoiser)
 
     suite = sub.add_parser("suite", help="build a benchmark suite (policy ladder, behavior policy, oracle)")
     add_suite_arguments(suite)

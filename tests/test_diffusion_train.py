@@ -20,9 +20,9 @@ from stitch_jax.data.io import save_npz
 from stitch_jax.diffusion.config import DiffusionConfig
 from stitch_jax.data.windows import gather_windows, window_starts
 from stitch_jax.diffusion.losses import denoise_mean, loss
-from stitch_jax.diffusion.train import (DiffusionTrainState, TrainedDiffusion, init_train_state,
-                                        latest_checkpoint, load_trained_diffusion, train_diffusion,
-                                        train_from_config_file)
+from stitch_jax.diffusion.train import (DiffusionTrainState, TrainedDiffusion, export_trained_diffusion,
+                                        init_train_state, latest_checkpoint, load_trained_diffusion,
+                                        train_diffusion, train_from_config_file)
 from stitch_jax.diffusion.unet import TemporalUNet
 
 WEIGHT, MEANS, SIGMA = 0.3, np.array([[-2.0, 1.5], [1.5, -1.0]]), 0.4  # mixture of two (s, a) Gaussians
@@ -251,3 +251,21 @@ def test_optax_incremental_update_is_the_hand_written_ema_bit_for_bit(decay):
     got = jax.jit(lambda p, e: optax.incremental_update(e, p, decay))(params, ema)
     for w, g in zip(jax.tree.leaves(want), jax.tree.leaves(got)):
         np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+
+
+def test_exported_model_loads_like_the_run_dir(run, tmp_path):
+    run_dir, trained = run
+    from stitch_jax.cli import main
+    main(["export-denoiser", str(run_dir), str(tmp_path / "slim")])
+    loaded = load_trained_diffusion(tmp_path / "slim")
+    assert loaded.config == CONFIG and (loaded.obs_dim, loaded.act_dim) == (1, 1)
+    for a, b in zip(jax.tree_util.tree_leaves((trained.params, trained.normalizer, trained.schedule)),
+                    jax.tree_util.tree_leaves((loaded.params, loaded.normalizer, loaded.schedule))):
+        np.testing.assert_array_equal(a, b)
+    assert checkpoint.restore(tmp_path / "slim" / "model")[1]["step"] == 3000
+    size = lambda d: sum(f.stat().st_size for f in d.rglob("*") if f.is_file())  # noqa: E731
+    assert size(tmp_path / "slim") < 0.4 * size(latest_checkpoint(run_dir))
+    with pytest.raises(ValueError, match="exists already"):
+        export_trained_diffusion(loaded, tmp_path / "slim")
+    with pytest.raises(FileNotFoundError, match="no exported model"):
+        load_trained_diffusion(tmp_path / "empty")

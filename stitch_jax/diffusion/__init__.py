@@ -8,7 +8,7 @@ __getattr__, __dir__ = lazy_namespace(__name__, {
     "DiffusionConfig": "config",
     "q_sample": "losses", "loss": "losses", "denoise_mean": "losses",
     "train_diffusion": "train", "TrainedDiffusion": "train", "DiffusionTrainState": "train",
-    "load_trained_diffusion": "train",
+    "load_trained_diffusion": "train", "export_trained_diffusion": "train",
     "GuidanceConfig": "guidance",
     "sample_chunk": "sampler", "SamplerConfig": "sampler",
     "stitch": "stitching", "Rollouts": "stitching",

@@ -11,7 +11,9 @@ gradient is the mean over all rows (`batch_size` must be a multiple of the devic
 one-entry mesh; more devices change the result only by float rounding of the sums.
 
 Run directory layout: `run_dir/checkpoints/step_<k>/` (the latest only; see `stitch_jax.checkpoint`) and
-`run_dir/train_log.jsonl` (one line per block: step, mean loss, steps/s).
+`run_dir/train_log.jsonl` (one line per block: step, mean loss, steps/s). `export_trained_diffusion` writes the
+sampling-only form, `out_dir/model/` (EMA params and normalizer, a quarter of a checkpoint's size: no raw params, no
+Adam moments), which `load_trained_diffusion` reads like a run directory but which cannot resume training.
 """
 
 import functools
@@ -41,6 +43,7 @@ from stitch_jax.progress import Progress
 from stitch_jax.sharding import batch_mesh, check_divisible, check_mesh, replicate, replicated, split
 
 CHECKPOINT_DIR = "checkpoints"
+MODEL_DIR = "model"
 LOG_FILE = "train_log.jsonl"
 
 
@@ -284,21 +287,51 @@ def _log(run_dir, record: dict) -> None:
         f.write(json.dumps(record) + "\n")
 
 
-def load_trained_diffusion(run_dir) -> TrainedDiffusion:
-    """TrainedDiffusion (EMA params) from the latest checkpoint under `run_dir`."""
-    path = latest_checkpoint(run_dir)
-    if path is None:
-        raise FileNotFoundError(f"no diffusion checkpoint under {_checkpoint_root(run_dir)}")
-    _, meta = checkpoint.restore(path)
+def _model_meta(meta: dict) -> tuple:
     config = DiffusionConfig.from_dict(meta["diffusion"])
-    obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])
-    like_state = jax.eval_shape(lambda: init_train_state(config, obs_dim, act_dim, jax.random.PRNGKey(0)))
-    like_norm = Normalizer(mean=jnp.zeros(obs_dim + act_dim), std=jnp.ones(obs_dim + act_dim))
-    tree, _ = checkpoint.restore(path, like={"state": like_state, "normalizer": like_norm})
+    return config, int(meta["obs_dim"]), int(meta["act_dim"])
+
+
+def load_trained_diffusion(run_dir) -> TrainedDiffusion:
+    """TrainedDiffusion (EMA params) from the latest checkpoint under `run_dir`, or from the exported model
+    `run_dir/model/` (`export_trained_diffusion`) when it holds no checkpoint."""
+    path = latest_checkpoint(run_dir)
+    model_path = pathlib.Path(run_dir) / MODEL_DIR
+    if path is None and (model_path / "manifest.json").exists():
+        config, obs_dim, act_dim = _model_meta(checkpoint.restore(model_path)[1])
+        like_params = jax.eval_shape(lambda: init_train_state(config, obs_dim, act_dim,
+                                                              jax.random.PRNGKey(0))).ema_params
+        like_norm = Normalizer(mean=jnp.zeros(obs_dim + act_dim), std=jnp.ones(obs_dim + act_dim))
+        tree, _ = checkpoint.restore(model_path, like={"params": like_params, "normalizer": like_norm})
+        params, normalizer = tree["params"], tree["normalizer"]
+    elif path is None:
+        raise FileNotFoundError(f"no diffusion checkpoint under {_checkpoint_root(run_dir)} and no exported model "
+                                f"at {model_path}")
+    else:
+        config, obs_dim, act_dim = _model_meta(checkpoint.restore(path)[1])
+        like_state = jax.eval_shape(lambda: init_train_state(config, obs_dim, act_dim, jax.random.PRNGKey(0)))
+        like_norm = Normalizer(mean=jnp.zeros(obs_dim + act_dim), std=jnp.ones(obs_dim + act_dim))
+        tree, _ = checkpoint.restore(path, like={"state": like_state, "normalizer": like_norm})
+        params, normalizer = tree["state"].ema_params, tree["normalizer"]
     return TrainedDiffusion(config=config, obs_dim=obs_dim, act_dim=act_dim,
-                            params=jax.tree.map(jnp.asarray, tree["state"].ema_params),
+                            params=jax.tree.map(jnp.asarray, params),
                             schedule=cosine_schedule(config.n_diffusion_steps),
-                            normalizer=jax.tree.map(jnp.asarray, tree["normalizer"]))
+                            normalizer=jax.tree.map(jnp.asarray, normalizer))
+
+
+def export_trained_diffusion(trained: TrainedDiffusion, out_dir, *, step: int | None = None) -> pathlib.Path:
+    """Write `trained` (EMA params, normalizer, config) to `out_dir/model/` for sampling only; returns that path.
+    `out_dir` must not hold a model already (ValueError). `step`: the training steps it had, kept in the meta."""
+    if not isinstance(trained, TrainedDiffusion):
+        raise TypeError(f"export_trained_diffusion: expected a TrainedDiffusion, got {type(trained).__name__}")
+    path = pathlib.Path(out_dir) / MODEL_DIR
+    if path.exists():
+        raise ValueError(f"{path} exists already; export to a fresh directory")
+    meta = {"diffusion": trained.config.to_dict(), "obs_dim": trained.obs_dim, "act_dim": trained.act_dim,
+            "step": step}
+    checkpoint.save(path, {"params": jax.device_get(trained.params),
+                           "normalizer": jax.device_get(trained.normalizer)}, meta)
+    return path
 
 
 def train_from_config_file(path, run_dir, data=None, *, task_data=None, resume=True,
