@@ -39,7 +39,7 @@ def _export_denoiser(args) -> None:
 def add_suite_arguments(parser: argparse.ArgumentParser) -> None:
     """`--task` (required), `--out`, `--seed`, resume controls and size overrides of the default recipe."""
     from stitch_jax.envs.registry import TASKS
-    from stitch_jax.suites.build import DEFAULT_WORK_ROOT, STAGES
+    from stitch_jax.suites.build import DEFAULT_WORK_ROOT, ORACLE_CHUNK, STAGES
     from stitch_jax.suites.recipe import DEFAULT_ROOT
 
     parser.add_argument("--task", required=True, choices=TASKS)
@@ -65,6 +65,9 @@ def add_suite_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-horizon", type=int, help="oracle horizon (default: the task's)")
     parser.add_argument("--max-ppo-seconds", type=float, help="cap on the trainer's wall time (<= 0: no cap)")
     parser.add_argument("--max-ppo-updates", type=int, help="stop the trainer (PPO or SAC) after this many updates")
+    parser.add_argument("--oracle-chunk", type=int, default=ORACLE_CHUNK,
+                        help=f"candidates per oracle call, saved after each (default {ORACLE_CHUNK}; keep it when "
+                             "resuming)")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -93,7 +96,8 @@ def _suite(args) -> None:
     deadline = None if args.stop_after is None else t0 + args.stop_after
     try:
         suite = build_suite(recipe_from_args(args), args.out, progress=not args.no_progress, work_dir=args.work_dir,
-                            resume=args.resume, deadline=deadline, stop_before=args.stop_before)
+                            resume=args.resume, deadline=deadline, stop_before=args.stop_before,
+                            oracle_chunk=args.oracle_chunk)
     except BuildInterrupted as err:
         print(f"{err} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
         raise SystemExit(EXIT_RESUMABLE) from None

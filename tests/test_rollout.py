@@ -154,3 +154,21 @@ def test_trajectories_share_the_oracle_keys_and_termination():
     np.testing.assert_array_equal(alive[..., 1:], alive[..., :-1] & ~fallen_next[..., :-1])
     with pytest.raises(ValueError, match="n_rollouts"):
         rollout.rollout_trajectories(task, policy, params, key, 0, horizon)
+
+
+def test_returns_of_a_chunk_get_the_keys_of_the_whole_call():
+    """Policies first .. first+P-1 of a call over `total` policies, computed alone, get that call's rollouts."""
+    task = make_task("pendulum")
+    policy = GaussianPolicy(task.obs_dim, task.act_dim, hidden=(8,))
+    params = jax.vmap(lambda k: policy.init(k))(jax.random.split(jax.random.PRNGKey(0), 5))
+    key = jax.random.PRNGKey(1)
+    whole = rollout_returns(task, policy, params, key, 3, horizon=20)
+    take = lambda a, b: jax.tree.map(lambda x: x[a:b], params)  # noqa: E731
+    for first in (0, 2, 3):
+        np.testing.assert_allclose(rollout_returns(task, policy, take(first, first + 2), key, 3, horizon=20,
+                                                   first=first, total=5), whole[first:first + 2], rtol=1e-6)
+    assert not np.allclose(rollout_returns(task, policy, take(2, 4), key, 3, horizon=20), whole[2:4])
+    with pytest.raises(ValueError, match="within total"):
+        rollout_returns(task, policy, take(3, 5), key, 3, horizon=20, first=4, total=5)
+    with pytest.raises(ValueError, match="needs `total`"):
+        rollout_returns(task, policy, take(3, 5), key, 3, horizon=20, first=3)

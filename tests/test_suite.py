@@ -220,30 +220,38 @@ def _artifacts(path):
 
 
 def test_resumed_build_equals_uninterrupted(tmp_path, monkeypatch):
-    """Stopped once inside PPO (deadline) and once by a crash in the oracle stage, then resumed: the same suite."""
+    """Stopped once inside PPO (deadline) and once by a crash in the oracle stage's second chunk, then resumed: the
+    same suite (oracle chunks of 3 of the 4 candidates: the last overlaps the one before)."""
     from stitch_jax.envs import rollout
 
     recipe = _tiny_recipe()
-    build_suite(recipe, tmp_path / "a", progress=False, work_dir=tmp_path / "wa")
+    build_suite(recipe, tmp_path / "a", progress=False, work_dir=tmp_path / "wa", oracle_chunk=3)
     with pytest.raises(BuildInterrupted, match="--resume"):
-        build_suite(recipe, tmp_path / "b", progress=False, work_dir=tmp_path / "wb", deadline=time.perf_counter())
+        build_suite(recipe, tmp_path / "b", progress=False, work_dir=tmp_path / "wb", deadline=time.perf_counter(),
+                    oracle_chunk=3)
     state = json.loads((tmp_path / "wb" / "ppo" / "state" / "config.json").read_text())
     assert 0 < state["updates_done"] < recipe.ppo.num_updates
 
     real, calls = rollout.rollout_returns, []
 
     def crash_on_oracle(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 2:
+        calls.append(kwargs.get("first"))
+        if len(calls) == 3:
             raise RuntimeError("machine taken back")
         return real(*args, **kwargs)
 
     monkeypatch.setattr(rollout, "rollout_returns", crash_on_oracle)
     with pytest.raises(RuntimeError, match="taken back"):
-        build_suite(recipe, tmp_path / "b", progress=False, work_dir=tmp_path / "wb", resume=True)
-    monkeypatch.setattr(rollout, "rollout_returns", real)
+        build_suite(recipe, tmp_path / "b", progress=False, work_dir=tmp_path / "wb", resume=True, oracle_chunk=3)
+    assert calls == [None, 0, 1]  # screen, first oracle chunk, crash in the second
+    partial = json.loads((tmp_path / "wb" / "oracle_partial.json").read_text())
+    n_candidates = len(partial["candidates"])
+    assert list(partial["chunks"]) == ["0"] and n_candidates == 4
     assert (tmp_path / "wb" / "screen.json").exists() and not (tmp_path / "wb" / "oracle.json").exists()
-    build_suite(recipe, tmp_path / "b", progress=False, work_dir=tmp_path / "wb", resume=True)
+    calls.clear()
+    monkeypatch.setattr(rollout, "rollout_returns", lambda *a, **k: calls.append(k.get("first")) or real(*a, **k))
+    build_suite(recipe, tmp_path / "b", progress=False, work_dir=tmp_path / "wb", resume=True, oracle_chunk=3)
+    assert calls == [1]  # chunk 0 kept
 
     a, b = _artifacts(tmp_path / "a" / "pendulum"), _artifacts(tmp_path / "b" / "pendulum")
     jax.tree.map(np.testing.assert_array_equal, a[:2], b[:2])

@@ -12,13 +12,17 @@ from stitch_jax.envs.acting import unroll
 from stitch_jax.envs.spec import TaskSpec, check_policy
 
 
-def rollout_keys(key, n_policies: int, n_rollouts: int, horizon: int):
+def rollout_keys(key, n_policies: int, n_rollouts: int, horizon: int, first=0, total: int | None = None):
     """Key scheme of `rollout_returns`: (reset keys `[P, n]`, action keys `[P, n, H]`).
 
     Rollout (p, i) gets `split(key, P*n)[p*n + i]`, split into (reset key, action key); the action key is
-    split into `horizon` per-step keys for `policy.sample`.
+    split into `horizon` per-step keys for `policy.sample`. With `total` (static), the P policies are policies
+    `first .. first + P - 1` (first may be traced) of a call over `total` policies and get that call's keys.
     """
-    keys = jax.random.split(key, n_policies * n_rollouts)
+    total = n_policies if total is None else total
+    keys = jax.random.split(key, total * n_rollouts)
+    if total != n_policies:
+        keys = jax.lax.dynamic_slice_in_dim(keys, first * n_rollouts, n_policies * n_rollouts)
     pairs = jax.vmap(jax.random.split)(keys)
     step_keys = jax.vmap(lambda k: jax.random.split(k, horizon))(pairs[:, 1])
     shape = (n_policies, n_rollouts)
@@ -26,12 +30,12 @@ def rollout_keys(key, n_policies: int, n_rollouts: int, horizon: int):
             step_keys.reshape(shape + (horizon,) + step_keys.shape[2:]))
 
 
-def _policy_steps(task, policy, horizon, n_rollouts, params, key, record):
+def _policy_steps(task, policy, horizon, n_rollouts, params, key, record, first=0, total=None):
     """`envs.acting.unroll` of P*n envs (one flat batch: one vmap, cheaper to compile; the policy vmapped P x n)
-    over H steps without reset -> `record(step)` stacked `[H, P*n, ...]`."""
+    over H steps without reset -> `record(step)` stacked `[H, P*n, ...]`; keys as `rollout_keys(..., first, total)`."""
     n_policies = jax.tree_util.tree_leaves(params)[0].shape[0]
     n_envs = n_policies * n_rollouts
-    reset_keys, step_keys = rollout_keys(key, n_policies, n_rollouts, horizon)
+    reset_keys, step_keys = rollout_keys(key, n_policies, n_rollouts, horizon, first, total)
     states = jax.vmap(task.reset)(reset_keys.reshape((n_envs,) + reset_keys.shape[2:]))
     sample = jax.vmap(jax.vmap(policy.sample, in_axes=(None, 0, 0)), in_axes=(0, 0, 0))
 
@@ -43,10 +47,10 @@ def _policy_steps(task, policy, horizon, n_rollouts, params, key, record):
     return steps
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
-def _returns(task, policy, horizon, n_rollouts, params, key, gamma):
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 8))
+def _returns(task, policy, horizon, n_rollouts, params, key, gamma, first, total):
     steps = _policy_steps(task, policy, horizon, n_rollouts, params, key,
-                          lambda step: (step.reward, step.terminal))
+                          lambda step: (step.reward, step.terminal), first, total)
 
     def accumulate(carry, step):
         alive, ret, discount = carry
@@ -72,18 +76,26 @@ def _check_arguments(task, policy, params, n_rollouts, horizon) -> tuple[int, in
 
 
 def rollout_returns(task: TaskSpec, policy, params, key, n_rollouts: int, horizon: int | None = None,
-                    gamma: float | None = None) -> jax.Array:
+                    gamma: float | None = None, *, first: int = 0, total: int | None = None) -> jax.Array:
     """Discounted returns `[P, n_rollouts]` of P policies (params stacked `[P, ...]`) with stochastic actions.
 
     R = sum_{t < H} gamma^t r_{t+1} over the transitions before termination: the reward of the transition into
     a terminal state counts, nothing after it. `horizon` (static, H) and `gamma` (traced) default to the task's.
-    One jitted program per (task, policy, H, n_rollouts, param shapes), reused across calls. Keys: `rollout_keys`.
+    One jitted program per (task, policy, H, n_rollouts, param shapes, total), reused across calls. Keys:
+    `rollout_keys`; with `total`, the P policies are policies first .. first + P - 1 of a call over `total`
+    policies and get that call's keys (a long oracle computed in chunks, `first` not recompiling).
     """
     n_rollouts, horizon = _check_arguments(task, policy, params, n_rollouts, horizon)
     gamma = float(task.gamma if gamma is None else gamma)
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"gamma must be in (0, 1], got {gamma}")
-    return _returns(task, policy, horizon, n_rollouts, params, key, jnp.float32(gamma))
+    n_policies = leading_size(params)
+    if total is not None and not (isinstance(first, int) and 0 <= first and first + n_policies <= total):
+        raise ValueError(f"policies first={first!r} .. first + {n_policies} - 1 do not lie within total={total!r}")
+    if total is None and first != 0:
+        raise ValueError("rollout_returns: `first` needs `total`")
+    return _returns(task, policy, horizon, n_rollouts, params, key, jnp.float32(gamma), jnp.int32(first),
+                    None if total is None or total == n_policies else int(total))
 
 
 class Trajectories(NamedTuple):

@@ -26,7 +26,8 @@ dataset statistics.
 Resumable: every stage keeps its state under `work_dir` (default `runs/suite-build/<task>`): the trainer's whole
 state as an orbax checkpoint in `<work_dir>/<ppo|sac>/` at least every `checkpoint_every_s` seconds (layout in
 `policies.snapshot_training`; once training is over its `state/` may be deleted), then `screen.json` and
-`oracle.json` as each stage ends. `resume=True` continues from there and gives the same suite as an uninterrupted
+`oracle.json` as each stage ends, and within the oracle stage `oracle_partial.json` after every chunk of
+`oracle_chunk` candidates. `resume=True` continues from there and gives the same suite as an uninterrupted
 build (same keys, same chunks); a `deadline` (a `time.perf_counter()` value) saves and raises `BuildInterrupted`
 at the next stage boundary or training chunk past it, and `stop_before` (one of `STAGES`) raises it before that
 stage or any later one that still has to run (e.g. train on one machine, finish on another). Without `resume`,
@@ -55,6 +56,9 @@ from stitch_jax.suites.selection import gap_ratio, screen_candidates, select_beh
 
 DEFAULT_WORK_ROOT = "runs/suite-build"
 CHECKPOINT_EVERY_S = 60.0
+ORACLE_CHUNK = 1
+"""Candidates per oracle call: one halfcheetah candidate's 200 x 768 steps take about 2 min on 2 CPU cores, so a
+build cut off in the oracle stage loses at most that (on an H100 a call is a few seconds either way)."""
 STAGES = ("screen", "oracle", "dataset")
 """The stages after training, in order (`stop_before` names one)."""
 
@@ -215,6 +219,39 @@ class _Work:
             self.write("devices", self.devices)
 
 
+def _oracle(work: _Work, task, policy, params, candidates, recipe, horizon, gamma, chunk, rollout_returns,
+            check_stop) -> dict:
+    """The oracle stage: `oracle_rollouts` rollouts of each candidate, `chunk` candidates per jitted call (the last
+    chunk ends at the last candidate, overlapping the one before, so every call has one shape), each call's mean
+    and SE saved to `oracle_partial.json` as it ends and skipped on resume; every rollout gets the key it gets in
+    one call over all candidates (`rollout_returns(first=, total=)`). Returns and writes the stage record."""
+    total = len(candidates)
+    chunk = min(int(chunk), total)
+    partial = work.read("oracle_partial") or {}
+    if partial and partial.get("candidates") != candidates.tolist():
+        raise ValueError(f"cannot resume: {work.path / 'oracle_partial.json'} belongs to other candidates")
+    done = {int(k): v for k, v in partial.get("chunks", {}).items()}
+    key, computed = stream_key(recipe.seed, "oracle"), 0
+    for first in sorted({min(a, total - chunk) for a in range(0, total, chunk)}):
+        if first in done:
+            continue
+        if computed:
+            check_stop("oracle")
+        computed += 1
+        returns = work.timed("oracle", rollout_returns, task, policy, _take(params, np.arange(first, first + chunk)),
+                             key, recipe.oracle_rollouts, horizon=horizon, gamma=gamma, first=first, total=total)
+        mean, se = _mean_se(returns)
+        done[first] = {"mean": mean.tolist(), "se": se.tolist()}
+        work.write("oracle_partial", {"candidates": candidates.tolist(), "chunk": chunk,
+                                      "chunks": {str(k): v for k, v in sorted(done.items())}})
+    mean, se = np.full(total, np.nan), np.full(total, np.nan)
+    for first, values in sorted(done.items(), reverse=True):
+        mean[first:first + len(values["mean"])], se[first:first + len(values["se"])] = values["mean"], values["se"]
+    stage = {"candidates": candidates.tolist(), "mean": mean.tolist(), "se": se.tolist()}
+    work.write("oracle", stage)
+    return stage
+
+
 def device_name() -> str:
     """This process's first JAX device, e.g. "NVIDIA H100 80GB HBM3" or "cpu (2 cores)"."""
     device = str(jax.devices()[0].device_kind)
@@ -232,8 +269,10 @@ def built_on(timings: dict, devices: dict) -> str:
 
 def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = True, *, work_dir=None,
                 resume: bool = False, deadline: float | None = None,
-                checkpoint_every_s: float = CHECKPOINT_EVERY_S, stop_before: str | None = None):
-    """Train, select, evaluate and write `out_root/<recipe.task>/`; returns the loaded `Suite` (see module doc)."""
+                checkpoint_every_s: float = CHECKPOINT_EVERY_S, stop_before: str | None = None,
+                oracle_chunk: int = ORACLE_CHUNK):
+    """Train, select, evaluate and write `out_root/<recipe.task>/`; returns the loaded `Suite` (see module doc).
+    `oracle_chunk`: candidates per oracle call (`_oracle`); keep it across a resumed build."""
     from stitch_jax import checkpoint
     from stitch_jax.data.normalize import Normalizer
     from stitch_jax.envs.collect import make_dataset
@@ -257,7 +296,7 @@ def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = Tru
             raise BuildInterrupted(f"suite {recipe.task}: stopped before the {stage} stage (stop_before="
                                    f"{stop_before!r}); state in {work.path}, continue with --resume")
         if deadline is not None and time.perf_counter() > deadline:
-            raise BuildInterrupted(f"suite {recipe.task}: stopped before the {stage} stage (deadline); state in "
+            raise BuildInterrupted(f"suite {recipe.task}: stopped at the {stage} stage (deadline); state in "
                                    f"{work.path}, continue with --resume")
 
     train = {"ppo": train_ppo, "sac": train_sac}[recipe.trainer]
@@ -288,11 +327,8 @@ def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = Tru
     stage = work.read("oracle")
     if stage is None:
         check_stop("oracle")
-        returns = work.timed("oracle", rollout_returns, task, policy, _take(snapshots, candidates),
-                             stream_key(recipe.seed, "oracle"), recipe.oracle_rollouts, horizon=horizon, gamma=gamma)
-        mean, se = _mean_se(returns)
-        stage = {"candidates": candidates.tolist(), "mean": mean.tolist(), "se": se.tolist()}
-        work.write("oracle", stage)
+        stage = _oracle(work, task, policy, _take(snapshots, candidates), candidates, recipe, horizon, gamma,
+                        oracle_chunk, rollout_returns, check_stop)
     mean, se = np.asarray(stage["mean"]), np.asarray(stage["se"])
     pos = select_ladder(mean, recipe.n_targets)
     b_pos = select_behavior(mean, recipe.behavior_fraction, exclude=pos)
