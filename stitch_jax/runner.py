@@ -273,11 +273,13 @@ def estimator_key(seed: int, name: str, purpose: str):
 
 
 def _denoiser(spec, overrides, data, key, work_dir: pathlib.Path, progress: bool) -> tuple:
-    """A TrainedDiffusion from a DiffusionConfig JSON path (trained in `work_dir`, resuming its checkpoint) or a
-    trained run directory; returns (model, {"train_s", "resumed_from_step"})."""
+    """A TrainedDiffusion from a DiffusionConfig JSON path (trained in `work_dir`, resuming its checkpoint, or the
+    model exported there by `stitch_jax export-denoiser` once fully trained) or a trained run directory; returns
+    (model, {"train_s", "resumed_from_step"})."""
     from stitch_jax import checkpoint
     from stitch_jax.diffusion.config import DiffusionConfig
-    from stitch_jax.diffusion.train import latest_checkpoint, load_trained_diffusion, train_diffusion
+    from stitch_jax.diffusion.train import (latest_checkpoint, load_exported_diffusion, load_trained_diffusion,
+                                            train_diffusion)
 
     path = paths.resolve(spec)
     if path.is_dir():
@@ -292,6 +294,10 @@ def _denoiser(spec, overrides, data, key, work_dir: pathlib.Path, progress: bool
     raw.update(overrides or {})
     config = DiffusionConfig.from_dict(raw)
     latest = latest_checkpoint(work_dir)
+    if latest is None:
+        exported = load_exported_diffusion(work_dir, config, data)
+        if exported is not None:
+            return exported, {"train_s": 0.0, "resumed_from_step": None, "loaded_from": str(work_dir / "model")}
     resumed = None if latest is None else int(checkpoint.restore(latest)[1]["step"])
     started = time.perf_counter()
     model = train_diffusion(config, data, key, run_dir=work_dir, resume=True, progress=progress)
@@ -308,10 +314,10 @@ def fit_keywords(name: str, settings: dict, data, seed: int, work_dir: pathlib.P
     overrides = kwargs.pop("diffusion_overrides", None)
     spec = kwargs.get("diffusion")
     if isinstance(spec, str) and spec in ESTIMATOR_NAMES:
-        from stitch_jax.diffusion.train import latest_checkpoint
+        from stitch_jax.diffusion.train import has_trained_diffusion
 
         trained = work_dir.parent / spec / "denoiser"
-        found = latest_checkpoint(trained) is not None
+        found = has_trained_diffusion(trained)
         if overrides or not found:
             raise ValueError(f"fit.{name}.diffusion = {spec!r} reuses the denoiser that estimator {spec!r} trained "
                              f"in this run ({trained}, {'found' if found else 'not found'}): "

@@ -319,6 +319,31 @@ def load_trained_diffusion(run_dir) -> TrainedDiffusion:
                             normalizer=jax.tree.map(jnp.asarray, normalizer))
 
 
+def load_exported_diffusion(run_dir, config: DiffusionConfig, transitions: Transitions) -> TrainedDiffusion | None:
+    """The exported model `run_dir/model/` when it is what `train_diffusion(config, transitions, ..., run_dir)`
+    would end with (same config, all `config.steps` trained, same data statistics), None when there is none;
+    ValueError when there is one from another config, length or dataset."""
+    path = pathlib.Path(run_dir) / MODEL_DIR
+    if not (path / "manifest.json").exists():
+        return None
+    meta = checkpoint.restore(path)[1]
+    _check_compatible(path, meta, config, transitions.obs_dim, transitions.act_dim)
+    if meta.get("step") != config.steps:
+        raise ValueError(f"exported model {path} was trained {meta.get('step')} steps, the config asks for "
+                         f"{config.steps}")
+    model = load_trained_diffusion(run_dir)
+    normalizer = Normalizer.for_transitions(transitions)
+    if not (np.allclose(model.normalizer.mean, normalizer.mean, rtol=1e-5, atol=1e-6)
+            and np.allclose(model.normalizer.std, normalizer.std, rtol=1e-5, atol=1e-6)):
+        raise ValueError(f"exported model {path} was trained on different data (normalizer statistics differ)")
+    return model
+
+
+def has_trained_diffusion(run_dir) -> bool:
+    """Whether `run_dir` holds a training checkpoint or an exported model (what `load_trained_diffusion` reads)."""
+    return latest_checkpoint(run_dir) is not None or (pathlib.Path(run_dir) / MODEL_DIR / "manifest.json").exists()
+
+
 def export_trained_diffusion(trained: TrainedDiffusion, out_dir, *, step: int | None = None) -> pathlib.Path:
     """Write `trained` (EMA params, normalizer, config) to `out_dir/model/` for sampling only; returns that path.
     `out_dir` must not hold a model already (ValueError). `step`: the training steps it had, kept in the meta."""
