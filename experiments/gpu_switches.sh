@@ -33,6 +33,6 @@ for entry in "${settings[@]}"; do
   grep "^| stitch" "$root/$name/results.md" 2>/dev/null | sed "s/^| stitch/| $name/" | tee -a "$out/switches_$task.md"
 done
 tar czf "$out/switches_$task.tgz" $(ls "$root"/*/results.* 2>/dev/null)
-if [ "$denoiser" != "$exported" ] && [ -f "$root/default/results.md" ] && python3 -m stitch_jax export-denoiser "$denoiser" "$exported" >/dev/null 2>&1; then
+if [ "$denoiser" != "$exported" ] && grep -q "^| stitch" "$root/default/results.md" 2>/dev/null && python3 -m stitch_jax export-denoiser "$denoiser" "$exported" >/dev/null 2>&1; then
   tar czf "$out/denoiser_${task}_s${seed}.tgz" "$exported"
 fi
