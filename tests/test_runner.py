@@ -405,3 +405,28 @@ def test_two_jobs_give_the_sequential_estimates_in_config_order_and_keep_a_failu
         assert saved["estimators"][name]["metrics"] == sequential["estimators"][name]["metrics"]
     assert any(line.startswith("[eval] (2/3) good: Log-RMSE") for line in lines)  # the workers' lines reach log
     assert runner.start_order(["naive", "fqe", "wpdis", "stitch"]) == ["stitch", "fqe", "naive", "wpdis"]
+
+
+def test_an_exported_denoiser_in_the_work_dir_is_loaded_not_trained(interrupted_then_resumed, denoiser_config,
+                                                                      tmp_path):
+    """A fully trained denoiser exported into an estimator's work dir is what the runner uses there (the runner
+    of a later GPU call gets it without the checkpoint); one of another length or data is refused."""
+    from stitch_jax.diffusion.train import export_trained_diffusion, load_trained_diffusion
+
+    trained = load_trained_diffusion(interrupted_then_resumed[0] / "stitch" / "denoiser")
+    data = SUITE.dataset(1000)
+    work = tmp_path / "stitch" / "denoiser"
+    export_trained_diffusion(trained, work, step=30)
+    model, info = runner._denoiser(denoiser_config, None, data, jax.random.PRNGKey(0), work, False)
+    assert info == {"train_s": 0.0, "resumed_from_step": None, "loaded_from": str(work / "model")}
+    assert not (work / "checkpoints").exists()
+    for a, b in zip(jax.tree_util.tree_leaves(model.params), jax.tree_util.tree_leaves(trained.params)):
+        np.testing.assert_array_equal(a, b)
+    kwargs, _ = runner.fit_keywords("dwm", {"diffusion": "stitch"}, data, 0, tmp_path / "dwm", False)
+    assert kwargs["diffusion"].config == trained.config
+    export_trained_diffusion(trained, tmp_path / "short", step=20)
+    with pytest.raises(ValueError, match="trained 20 steps, the config asks for 30"):
+        runner._denoiser(denoiser_config, None, data, jax.random.PRNGKey(0), tmp_path / "short", False)
+    export_trained_diffusion(trained, tmp_path / "other", step=30)
+    with pytest.raises(ValueError, match="different data"):
+        runner._denoiser(denoiser_config, None, SUITE.dataset(500), jax.random.PRNGKey(0), tmp_path / "other", False)
