@@ -5,8 +5,8 @@ for each selected estimator: fits it (`Cls.fit(data, suite.policy, key, task=, b
 progress=, **config["fit"][name])`), compiles and runs `estimate` on every target policy for `trials` trials, and
 scores the estimates against the suite's oracle (`stitch_jax.metrics.summarize`). After each estimator it rewrites
 
-    run_dir/results.json   per-policy per-trial estimates, metrics, fit / compile / estimate seconds, settings,
-                           versions, device, skipped estimators
+    run_dir/results.json   per-policy per-trial estimates, metrics, fit / compile / estimate seconds and the device
+                           that measured them, settings, versions, device, skipped estimators
     run_dir/results.md     one row per estimator: Log-RMSE, Spearman, Regret@1 (mean ± SE over trials; the best
                            of each column in bold, whichever estimator it is), then the per-policy means
     run_dir/figures/       scatter_<name>.png (estimate vs oracle, y = x) and, for estimators with a
@@ -439,6 +439,10 @@ def write_results(run_dir: pathlib.Path, state: dict) -> None:
     if records:
         lines += ["", "Mean estimate per target policy:", "",
                   per_policy_table(records, state["oracle"], state["oracle_se"])]
+    cards = {r["name"]: r.get("device", state["device"]["device"]) for r in records}
+    if len(set(cards.values())) > 1:
+        lines.append("- Seconds were measured on different devices (runs resumed elsewhere): " +
+                     "; ".join(f"{name} on {card}" for name, card in cards.items()))
     for name, reason in state["skipped"].items():
         lines.append(f"- {name}: skipped ({reason})")
     for name, reason in state["failed"].items():
@@ -527,7 +531,8 @@ def run_evaluation(config: dict, run_dir, *, suite=None, registry: dict | None =
     log(f"[eval] {config['task']}: {len(data)} behavior transitions ({time.perf_counter() - started:.1f} s), "
         f"{suite.n_targets} target policies, {config['trials']} trials, horizon {suite.oracle.get('horizon')}")
     state = _new_state(config, suite, len(data))
-    finished = {} if old is None else old["estimators"]
+    finished = {} if old is None else {name: {"device": old["device"]["device"], **record}  # records from before
+                                       for name, record in old["estimators"].items()}  # "device" was per run
     write_results(run_dir, state)
 
     names = config["estimators"]
@@ -665,7 +670,7 @@ def _run_one(name, cls, settings, config, suite, data, run_dir, progress, log, t
     result = evaluate(estimator, suite, estimator_key(config["seed"], name, "estimate"), config["trials"],
                       top_k=config["top_k"])
     record = {**result, "name": name, "class": f"{cls.__module__}.{cls.__qualname__}", "settings": settings,
-              "fit_s": fit_s, **info}
+              "fit_s": fit_s, "device": device()["device"], **info}
     m = result["metrics"]
     log(f"{tag}: Log-RMSE {_fmt(m['log_rmse'])}, Spearman {_fmt(m['spearman'])}, Regret@1 "
         f"{_fmt(m['regret_at_1'])} (fit {fit_s:.1f} s, compile {result['compile_s']:.1f} s, estimate "

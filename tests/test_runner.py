@@ -430,3 +430,25 @@ def test_an_exported_denoiser_in_the_work_dir_is_loaded_not_trained(interrupted_
     export_trained_diffusion(trained, tmp_path / "other", step=30)
     with pytest.raises(ValueError, match="different data"):
         runner._denoiser(denoiser_config, None, SUITE.dataset(500), jax.random.PRNGKey(0), tmp_path / "other", False)
+
+
+def test_a_record_kept_from_a_run_on_another_device_is_named_in_the_table(interrupted_then_resumed, tmp_path):
+    import shutil
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(interrupted_then_resumed[0], run_dir)
+    saved = json.loads((run_dir / "results.json").read_text())
+    here = runner.device()["device"]
+    assert {r["device"] for r in saved["estimators"].values()} == {here}
+    saved["device"]["device"] = "NVIDIA H100 80GB HBM3"
+    for record in saved["estimators"].values():
+        del record["device"]  # as written before records named their device
+    (run_dir / "results.json").write_text(json.dumps(saved))
+    config = base_config(["good", "stitch", "reversed"], stitch=saved["estimators"]["stitch"]["settings"])
+    config["fit"]["reversed"] = {"values": ORACLE[::-1], "noise": 1.0}  # new settings: estimated again, here
+    again = runner.run_evaluation(config, run_dir, registry=REGISTRY, suite=SUITE, resume=True, figures=False,
+                                  **QUIET)
+    assert {name: r["device"] for name, r in again["estimators"].items()} == {
+        "good": "NVIDIA H100 80GB HBM3", "stitch": "NVIDIA H100 80GB HBM3", "reversed": here}
+    assert (f"measured on different devices (runs resumed elsewhere): good on NVIDIA H100 80GB HBM3; stitch on "
+            f"NVIDIA H100 80GB HBM3; reversed on {here}") in (run_dir / "results.md").read_text()
