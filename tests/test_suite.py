@@ -113,13 +113,15 @@ def test_recipe_round_trip_and_validation():
 
 @pytest.mark.parametrize("task", COMMITTED)
 def test_committed_recipe_json_loads_as_a_recipe(task):
-    """The recipe fields of every committed recipe.json (written before recipes could name SAC) load as PPO
-    recipes, their missing fields at the defaults."""
+    """The recipe fields of every committed recipe.json load as a recipe of its trainer: those written before
+    recipes could name SAC (no "sac" key) as PPO recipes, their missing fields at the defaults."""
     record = json.loads((ROOT / task / "recipe.json").read_text())
     names = {f.name for f in dataclasses.fields(SuiteRecipe)}
     recipe = SuiteRecipe.from_dict({k: v for k, v in record.items() if k in names})
-    assert (recipe.task, recipe.trainer, recipe.sac) == (task, "ppo", None)
-    assert recipe.ppo.to_dict() == record["ppo"]
+    trainer = "sac" if record.get("sac") is not None else "ppo"
+    assert (recipe.task, recipe.trainer) == (task, trainer)
+    assert getattr(recipe, trainer).to_dict() == record[trainer]
+    assert getattr(recipe, {"sac": "ppo", "ppo": "sac"}[trainer]) is None
 
 
 @pytest.fixture(scope="module")
