@@ -22,11 +22,12 @@ cores, `SINGLE_THREADED_XLA`); the worker fits, evaluates and draws one estimato
 parent, which writes the results as each estimator finishes. Every estimator has its own keys (below), so the
 estimates are those of the sequential run (jobs 1, the default); the files list the estimators in config order
 either way. When one fails, no other starts, the running ones finish (and are saved), and then the error is
-raised. (The workers import the main module: a script that runs jobs > 1 needs `if __name__ == "__main__":`.)
+raised; with `keep_going` (sequential or parallel) the failure is recorded and the run goes on with the other
+estimators, ending normally (a long GPU benchmark keeps what the others measure; results.md lists the failure). (The workers import the main module: a script that runs jobs > 1 needs `if __name__ == "__main__":`.)
 
 Config (JSON; `DEFAULTS` lists every key): task, suite_root, seed, trials, top_k, dataset_transitions (None: the
 suite's recipe), estimators (names, in order), fit ({name: fit keywords}), figures ({rollout_samples,
-rollout_dims}), jobs (estimators run at once, default 1), description. Fit keywords are JSON, converted for every
+rollout_dims}), jobs (estimators run at once, default 1), keep_going (bool, default false: see above), description. Fit keywords are JSON, converted for every
 estimator where they name a model: `diffusion` as a path to a DiffusionConfig JSON (trained here, resumable;
 `diffusion_overrides` replaces fields) or to a trained run directory (loaded), or the name of an estimator earlier
 in the run whose denoiser is reused (e.g. DWM on STITCH's window model: `"diffusion": "stitch"`, jobs 1 only);
@@ -77,6 +78,7 @@ DEFAULTS = {
     "fit": {},
     "figures": {"rollout_samples": 4, "rollout_dims": [0, 1, 2]},
     "jobs": 1,
+    "keep_going": False,
 }
 RUN_KEYS = ("task", "seed", "trials", "top_k", "dataset_transitions")
 """Settings shared by every estimator of a run: a resumed run must match them."""
@@ -136,6 +138,8 @@ def validate_config(config: dict) -> dict:
         raise ValueError(f"eval config 'task' must name a suite (e.g. 'pendulum'), got {config.get('task')!r}")
     for key in ("trials", "top_k", "jobs"):
         _positive_int(config, key)
+    if not isinstance(config["keep_going"], bool):
+        raise ValueError(f"eval config 'keep_going' must be true or false, got {config['keep_going']!r}")
     if isinstance(config["seed"], bool) or not isinstance(config["seed"], int):
         raise ValueError(f"eval config 'seed' must be an int, got {config['seed']!r}")
     if config["dataset_transitions"] is not None:
@@ -501,7 +505,8 @@ def run_evaluation(config: dict, run_dir, *, suite=None, registry: dict | None =
     same settings (else an existing results.json is a FileExistsError, unless `overwrite` clears the run first).
     Estimators not implemented in this checkout are skipped with a note, or raise EstimatorUnavailable when
     `strict`; unknown names raise ValueError before any work. An estimator that raises stops the run after its
-    failure is written into results.json; finished estimators stay. With `config["jobs"]` > 1 the estimators run
+    failure is written into results.json (with `config["keep_going"]`, the run goes on with the next ones and
+    returns normally); finished estimators stay. With `config["jobs"]` > 1 the estimators run
     in worker processes, which get the suite, the dataset and the estimator classes by pickling (a registry's
     classes must be module-level). Returns the results dict.
     """
@@ -558,6 +563,8 @@ def run_evaluation(config: dict, run_dir, *, suite=None, registry: dict | None =
                 record, estimator = _run_one(name, cls, settings, config, suite, data, run_dir, progress, log, tag)
             except Exception as err:
                 _fail(run_dir, state, name, err, log, tag)
+                if config["keep_going"]:
+                    continue
                 raise
             _store(state, names, name, record)
             write_results(run_dir, state)
@@ -589,7 +596,8 @@ def start_order(names) -> list:
 
 def _run_parallel(todo, config, suite, data, run_dir, state, progress, figures, log) -> None:
     """Run the estimators of `todo` ((name, class, settings, tag) each) in `config["jobs"]` spawned worker
-    processes, writing the results as each finishes (see the module doc); re-raises the first failure.
+    processes, writing the results as each finishes (see the module doc); re-raises the first failure unless
+    `keep_going`.
 
     An estimator is handed to the pool only when a worker is free, so after a failure (or an interrupt) only the
     running ones are left to finish."""
@@ -601,8 +609,11 @@ def _run_parallel(todo, config, suite, data, run_dir, state, progress, figures, 
     single_threaded = workers >= (os.cpu_count() or 1)
     with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
                                                 initargs=(messages, single_threaded)) as pool:
-        while running or (waiting and first_error is None):
-            while waiting and first_error is None and len(running) < workers:
+        def stop() -> bool:
+            return first_error is not None and not config["keep_going"]
+
+        while running or (waiting and not stop()):
+            while waiting and not stop() and len(running) < workers:
                 name = waiting.pop(0)
                 running[pool.submit(_run_in_worker, *by_name[name], config, suite, data, run_dir, progress,
                                     figures)] = name
@@ -621,7 +632,7 @@ def _run_parallel(todo, config, suite, data, run_dir, state, progress, figures, 
     _relay(messages, log)
     for name in waiting:
         log(f"{by_name[name][3]}: not started (an earlier estimator failed)")
-    if first_error is not None:
+    if first_error is not None and not config["keep_going"]:
         raise first_error
 
 

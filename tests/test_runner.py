@@ -452,3 +452,20 @@ def test_a_record_kept_from_a_run_on_another_device_is_named_in_the_table(interr
         "good": "NVIDIA H100 80GB HBM3", "stitch": "NVIDIA H100 80GB HBM3", "reversed": here}
     assert (f"measured on different devices (runs resumed elsewhere): good on NVIDIA H100 80GB HBM3; stitch on "
             f"NVIDIA H100 80GB HBM3; reversed on {here}") in (run_dir / "results.md").read_text()
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_keep_going_records_a_failure_and_runs_the_estimators_after_it(tmp_path, jobs):
+    config = {**base_config(["failing", "good", "reversed"]), "jobs": jobs}
+    with pytest.raises(RuntimeError, match="lookup asked to fail"):
+        runner.run_evaluation(config, tmp_path / "stop", registry=REGISTRY, suite=SUITE, figures=False, **QUIET)
+    stopped = json.loads((tmp_path / "stop" / "results.json").read_text())
+    state = runner.run_evaluation({**config, "keep_going": True}, tmp_path / "go", registry=REGISTRY, suite=SUITE,
+                                  figures=False, **QUIET)
+    assert state["failed"] == {"failing": "RuntimeError: lookup asked to fail"}
+    assert list(state["estimators"]) == ["good", "reversed"]
+    assert "- failing: FAILED (RuntimeError: lookup asked to fail)" in (tmp_path / "go" / "results.md").read_text()
+    if jobs == 1:
+        assert stopped["estimators"] == {}  # without keep_going nothing after the failure ran
+    with pytest.raises(ValueError, match="'keep_going' must be true or false"):
+        runner.validate_config({**runner.merge_config(config), "keep_going": "yes"})
