@@ -456,16 +456,17 @@ def test_a_record_kept_from_a_run_on_another_device_is_named_in_the_table(interr
 
 @pytest.mark.parametrize("jobs", [1, 2])
 def test_keep_going_records_a_failure_and_runs_the_estimators_after_it(tmp_path, jobs):
+    """Without keep_going the failure stops the run (the parallel case: test_two_jobs_...); with it, the run goes
+    on and returns."""
     config = {**base_config(["failing", "good", "reversed"]), "jobs": jobs}
-    with pytest.raises(RuntimeError, match="lookup asked to fail"):
-        runner.run_evaluation(config, tmp_path / "stop", registry=REGISTRY, suite=SUITE, figures=False, **QUIET)
-    stopped = json.loads((tmp_path / "stop" / "results.json").read_text())
+    if jobs == 1:
+        with pytest.raises(RuntimeError, match="lookup asked to fail"):
+            runner.run_evaluation(config, tmp_path / "stop", registry=REGISTRY, suite=SUITE, figures=False, **QUIET)
+        assert json.loads((tmp_path / "stop" / "results.json").read_text())["estimators"] == {}
     state = runner.run_evaluation({**config, "keep_going": True}, tmp_path / "go", registry=REGISTRY, suite=SUITE,
                                   figures=False, **QUIET)
     assert state["failed"] == {"failing": "RuntimeError: lookup asked to fail"}
     assert list(state["estimators"]) == ["good", "reversed"]
     assert "- failing: FAILED (RuntimeError: lookup asked to fail)" in (tmp_path / "go" / "results.md").read_text()
-    if jobs == 1:
-        assert stopped["estimators"] == {}  # without keep_going nothing after the failure ran
     with pytest.raises(ValueError, match="'keep_going' must be true or false"):
         runner.validate_config({**runner.merge_config(config), "keep_going": "yes"})
