@@ -282,8 +282,8 @@ def _denoiser(spec, overrides, data, key, work_dir: pathlib.Path, progress: bool
     (model, {"train_s", "resumed_from_step"})."""
     from stitch_jax import checkpoint
     from stitch_jax.diffusion.config import DiffusionConfig
-    from stitch_jax.diffusion.train import (latest_checkpoint, load_exported_diffusion, load_trained_diffusion,
-                                            train_diffusion)
+    from stitch_jax.diffusion.train import (MODEL_DIR, latest_checkpoint, load_exported_diffusion,
+                                            load_trained_diffusion, train_diffusion)
 
     path = paths.resolve(spec)
     if path.is_dir():
@@ -301,7 +301,7 @@ def _denoiser(spec, overrides, data, key, work_dir: pathlib.Path, progress: bool
     if latest is None:
         exported = load_exported_diffusion(work_dir, config, data)
         if exported is not None:
-            return exported, {"train_s": 0.0, "resumed_from_step": None, "loaded_from": str(work_dir / "model")}
+            return exported, {"train_s": 0.0, "resumed_from_step": None, "loaded_from": str(work_dir / MODEL_DIR)}
     resumed = None if latest is None else int(checkpoint.restore(latest)[1]["step"])
     started = time.perf_counter()
     model = train_diffusion(config, data, key, run_dir=work_dir, resume=True, progress=progress)

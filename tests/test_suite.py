@@ -250,6 +250,8 @@ def test_resumed_build_equals_uninterrupted(tmp_path, monkeypatch):
     n_candidates = len(partial["candidates"])
     assert list(partial["chunks"]) == ["0"] and n_candidates == 4
     assert (tmp_path / "wb" / "screen.json").exists() and not (tmp_path / "wb" / "oracle.json").exists()
+    with pytest.raises(ValueError, match="chunks of 3 candidates, not 2; resume with --oracle-chunk 3"):
+        build_suite(recipe, tmp_path / "b", progress=False, work_dir=tmp_path / "wb", resume=True, oracle_chunk=2)
     calls.clear()
     monkeypatch.setattr(rollout, "rollout_returns", lambda *a, **k: calls.append(k.get("first")) or real(*a, **k))
     build_suite(recipe, tmp_path / "b", progress=False, work_dir=tmp_path / "wb", resume=True, oracle_chunk=3)

@@ -200,15 +200,19 @@ def _check_compatible(path, meta: dict, config: DiffusionConfig, obs_dim: int, a
                          f"data has {obs_dim}/{act_dim}")
 
 
+def _check_same_data(path, stored: Normalizer, normalizer: Normalizer) -> None:
+    """ValueError unless the normalizer stored at `path` is the one of the data given (same statistics)."""
+    if not (np.allclose(stored.mean, normalizer.mean, rtol=1e-5, atol=1e-6)
+            and np.allclose(stored.std, normalizer.std, rtol=1e-5, atol=1e-6)):
+        raise ValueError(f"{path} was trained on different data (normalizer statistics differ)")
+
+
 def _restore_state(path, fresh: DiffusionTrainState, normalizer: Normalizer) -> DiffusionTrainState:
     tree, _ = checkpoint.restore(path, like={"state": fresh, "normalizer": normalizer})
     state = jax.tree.map(jnp.asarray, tree["state"])
     if not np.array_equal(np.asarray(state.key), np.asarray(fresh.key)):
         raise ValueError(f"checkpoint {path} was trained with a different key/seed than the one given")
-    stored = tree["normalizer"]
-    if not (np.allclose(stored.mean, normalizer.mean, rtol=1e-5, atol=1e-6)
-            and np.allclose(stored.std, normalizer.std, rtol=1e-5, atol=1e-6)):
-        raise ValueError(f"checkpoint {path} was trained on different data (normalizer statistics differ)")
+    _check_same_data(f"checkpoint {path}", tree["normalizer"], normalizer)
     return state
 
 
@@ -287,44 +291,42 @@ def _log(run_dir, record: dict) -> None:
         f.write(json.dumps(record) + "\n")
 
 
-def _model_meta(meta: dict) -> tuple:
-    config = DiffusionConfig.from_dict(meta["diffusion"])
-    return config, int(meta["obs_dim"]), int(meta["act_dim"])
+def _exported_model(run_dir) -> pathlib.Path | None:
+    """`run_dir/model/` when it holds a complete exported model (`export_trained_diffusion`), else None."""
+    path = pathlib.Path(run_dir) / MODEL_DIR
+    return path if (path / "manifest.json").exists() else None
 
 
 def load_trained_diffusion(run_dir) -> TrainedDiffusion:
     """TrainedDiffusion (EMA params) from the latest checkpoint under `run_dir`, or from the exported model
     `run_dir/model/` (`export_trained_diffusion`) when it holds no checkpoint."""
     path = latest_checkpoint(run_dir)
-    model_path = pathlib.Path(run_dir) / MODEL_DIR
-    if path is None and (model_path / "manifest.json").exists():
-        config, obs_dim, act_dim = _model_meta(checkpoint.restore(model_path)[1])
-        like_params = jax.eval_shape(lambda: init_train_state(config, obs_dim, act_dim,
-                                                              jax.random.PRNGKey(0))).ema_params
-        like_norm = Normalizer(mean=jnp.zeros(obs_dim + act_dim), std=jnp.ones(obs_dim + act_dim))
-        tree, _ = checkpoint.restore(model_path, like={"params": like_params, "normalizer": like_norm})
-        params, normalizer = tree["params"], tree["normalizer"]
-    elif path is None:
-        raise FileNotFoundError(f"no diffusion checkpoint under {_checkpoint_root(run_dir)} and no exported model "
-                                f"at {model_path}")
-    else:
-        config, obs_dim, act_dim = _model_meta(checkpoint.restore(path)[1])
-        like_state = jax.eval_shape(lambda: init_train_state(config, obs_dim, act_dim, jax.random.PRNGKey(0)))
-        like_norm = Normalizer(mean=jnp.zeros(obs_dim + act_dim), std=jnp.ones(obs_dim + act_dim))
-        tree, _ = checkpoint.restore(path, like={"state": like_state, "normalizer": like_norm})
-        params, normalizer = tree["state"].ema_params, tree["normalizer"]
+    exported = path is None
+    if exported:
+        path = _exported_model(run_dir)
+        if path is None:
+            raise FileNotFoundError(f"no diffusion checkpoint under {_checkpoint_root(run_dir)} and no exported "
+                                    f"model at {pathlib.Path(run_dir) / MODEL_DIR}")
+    meta = checkpoint.restore(path)[1]
+    config = DiffusionConfig.from_dict(meta["diffusion"])
+    obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])
+    like_state = jax.eval_shape(lambda: init_train_state(config, obs_dim, act_dim, jax.random.PRNGKey(0)))
+    like_norm = Normalizer(mean=jnp.zeros(obs_dim + act_dim), std=jnp.ones(obs_dim + act_dim))
+    like = {"params": like_state.ema_params} if exported else {"state": like_state}
+    tree, _ = checkpoint.restore(path, like={**like, "normalizer": like_norm})
+    params = tree["params"] if exported else tree["state"].ema_params
     return TrainedDiffusion(config=config, obs_dim=obs_dim, act_dim=act_dim,
                             params=jax.tree.map(jnp.asarray, params),
                             schedule=cosine_schedule(config.n_diffusion_steps),
-                            normalizer=jax.tree.map(jnp.asarray, normalizer))
+                            normalizer=jax.tree.map(jnp.asarray, tree["normalizer"]))
 
 
 def load_exported_diffusion(run_dir, config: DiffusionConfig, transitions: Transitions) -> TrainedDiffusion | None:
     """The exported model `run_dir/model/` when it is what `train_diffusion(config, transitions, ..., run_dir)`
     would end with (same config, all `config.steps` trained, same data statistics), None when there is none;
     ValueError when there is one from another config, length or dataset."""
-    path = pathlib.Path(run_dir) / MODEL_DIR
-    if not (path / "manifest.json").exists():
+    path = _exported_model(run_dir)
+    if path is None:
         return None
     meta = checkpoint.restore(path)[1]
     _check_compatible(path, meta, config, transitions.obs_dim, transitions.act_dim)
@@ -332,16 +334,13 @@ def load_exported_diffusion(run_dir, config: DiffusionConfig, transitions: Trans
         raise ValueError(f"exported model {path} was trained {meta.get('step')} steps, the config asks for "
                          f"{config.steps}")
     model = load_trained_diffusion(run_dir)
-    normalizer = Normalizer.for_transitions(transitions)
-    if not (np.allclose(model.normalizer.mean, normalizer.mean, rtol=1e-5, atol=1e-6)
-            and np.allclose(model.normalizer.std, normalizer.std, rtol=1e-5, atol=1e-6)):
-        raise ValueError(f"exported model {path} was trained on different data (normalizer statistics differ)")
+    _check_same_data(f"exported model {path}", model.normalizer, Normalizer.for_transitions(transitions))
     return model
 
 
 def has_trained_diffusion(run_dir) -> bool:
     """Whether `run_dir` holds a training checkpoint or an exported model (what `load_trained_diffusion` reads)."""
-    return latest_checkpoint(run_dir) is not None or (pathlib.Path(run_dir) / MODEL_DIR / "manifest.json").exists()
+    return latest_checkpoint(run_dir) is not None or _exported_model(run_dir) is not None
 
 
 def export_trained_diffusion(trained: TrainedDiffusion, out_dir, *, step: int | None = None) -> pathlib.Path:

@@ -230,6 +230,10 @@ def _oracle(work: _Work, task, policy, params, candidates, recipe, horizon, gamm
     partial = work.read("oracle_partial") or {}
     if partial and partial.get("candidates") != candidates.tolist():
         raise ValueError(f"cannot resume: {work.path / 'oracle_partial.json'} belongs to other candidates")
+    if partial and partial.get("chunk") != chunk:
+        raise ValueError(f"cannot resume: {work.path / 'oracle_partial.json'} was computed in chunks of "
+                         f"{partial.get('chunk')} candidates, not {chunk}; resume with --oracle-chunk "
+                         f"{partial.get('chunk')}")
     done = {int(k): v for k, v in partial.get("chunks", {}).items()}
     key, computed = stream_key(recipe.seed, "oracle"), 0
     for first in sorted({min(a, total - chunk) for a in range(0, total, chunk)}):
