@@ -126,3 +126,32 @@ def test_episode_log_prob_in_batches_equals_the_whole_array(logged, monkeypatch)
     small_batches = PDIS.fit(data, POLICY, jax.random.PRNGKey(1), task=TASK, behavior=(policy, params), horizon=20)
     np.testing.assert_allclose(small_batches.estimate(TARGETS, jax.random.PRNGKey(2), trials=2), reference,
                                rtol=1e-5, atol=1e-6)
+
+
+def test_capped_log_weights_truncate_importance_sampling(logged):
+    """`max_log_weight` caps every cumulative log-weight: known values on a small array; on 768 steps of the
+    reference hi clip (2) the uncapped weights leave float32 and the capped ones stay finite; a cap above every
+    probe weight leaves PDIS unchanged, and a cap of −30 (weights ≤ e^−30) drives it to 0; "ionides" is ½·log E.
+    """
+    import jax.numpy as jnp
+
+    from stitch_jax.estimators.logged import cumulative_log_weights
+
+    np.testing.assert_allclose(cumulative_log_weights(jnp.array([[1.0, 1.0, -3.0, 1.0]]), 1.5),
+                               [[1.0, 1.5, -1.0, 0.0]])
+    long = jnp.full((2, 768), 2.0)
+    float32_max_log = np.log(np.finfo(np.float32).max)
+    assert float(cumulative_log_weights(long, None).max()) > float32_max_log
+    assert float(cumulative_log_weights(long, 80.0).max()) == 80.0 < float32_max_log
+    data, behavior = logged
+    key = jax.random.PRNGKey(5)
+    fit = lambda cap: PDIS.fit(data, POLICY, key, task=TASK, behavior=behavior, log_ratio_clip=None,  # noqa: E731
+                               max_log_weight=cap, resample=False).estimate(TARGETS, key)[0]
+    uncapped = fit(None)
+    np.testing.assert_allclose(fit(80.0), uncapped, rtol=1e-6)
+    np.testing.assert_allclose(fit(-30.0), 0.0, atol=1e-9)
+    assert np.all(np.abs(uncapped) > 1.0)
+    assert PDIS.fit(data, POLICY, key, task=TASK, behavior=behavior,
+                    max_log_weight="ionides").max_log_weight == pytest.approx(0.5 * np.log(2000))
+    with pytest.raises(ValueError, match="max_log_weight"):
+        PDIS.fit(data, POLICY, key, task=TASK, behavior=behavior, max_log_weight=200.0)

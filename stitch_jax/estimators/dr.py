@@ -16,6 +16,8 @@ see `critic_hyperparameters`), one pair per (trial, policy); the DR terms are co
 then `resample` (default True) bootstrap-resamples the episodes per (trial, policy). Per-sample values: one per
 resampled episode `[E]`. The critic is evaluated on `EPISODE_BATCH` episodes at a time (memory and speed only).
 Hyperparameters: the FQE critic keywords; `log_ratio_clip` (default None: unclipped, as the reference DR);
+`max_log_weight` (default None: no cap; else a cap on every cumulative log-weight, a number or "ionides",
+truncated importance sampling as in PDIS, which keeps the weights of long horizons inside float32);
 `n_action_samples` (default 2); `resample`.
 Assumptions: the behavior policy is known (`behavior=(policy, params)`) or behavior-cloned (`bc_kwargs`); both
 policies have normalised densities.
@@ -29,8 +31,9 @@ import numpy as np
 
 from stitch_jax.estimators.base import BatchedEstimator, check_inputs, first_nonfinite, resolve_horizon_gamma
 from stitch_jax.estimators.fqe import CriticConfig, CriticData, critic_hyperparameters, critic_q, train_critics
-from stitch_jax.estimators.logged import (check_clip, discounts, episode_log_prob, log_ratios, logged_episodes,
-                                         resample_indices, resolve_behavior)
+from stitch_jax.estimators.logged import (check_clip, check_max_log_weight, cumulative_log_weights, discounts,
+                                         episode_log_prob, log_ratios, logged_episodes, resample_indices,
+                                         resolve_behavior)
 from stitch_jax.keys import as_prng_key
 
 EPISODE_BATCH = 25
@@ -45,10 +48,12 @@ class DR(BatchedEstimator):
     bad_what = "episode"
 
     def __init__(self, data: CriticData, episodes, behavior_log_prob, target_policy, config: CriticConfig, *,
-                 gamma: float, log_ratio_clip=None, n_action_samples: int = 2, resample: bool = True):
+                 gamma: float, log_ratio_clip=None, max_log_weight=None, n_action_samples: int = 2,
+                 resample: bool = True):
         self.data, self.episodes, self.behavior_log_prob = data, episodes, behavior_log_prob
         self.target_policy, self.config, self.gamma = target_policy, config, float(gamma)
         self.log_ratio_clip, self.resample = check_clip(log_ratio_clip), bool(resample)
+        self.max_log_weight = check_max_log_weight(max_log_weight, episodes.n_episodes)
         if isinstance(n_action_samples, bool) or not isinstance(n_action_samples, (int, np.integer)) \
                 or n_action_samples < 1:
             raise ValueError(f"n_action_samples must be a positive int, got {n_action_samples!r}")
@@ -56,8 +61,8 @@ class DR(BatchedEstimator):
 
     @classmethod
     def fit(cls, transitions, target_policy, key, *, task=None, behavior=None, horizon=None, gamma=None,
-            progress: bool = True, log_ratio_clip=None, n_action_samples: int = 2, resample: bool = True,
-            bc_kwargs: dict | None = None, **critic_kwargs) -> "DR":
+            progress: bool = True, log_ratio_clip=None, max_log_weight=None, n_action_samples: int = 2,
+            resample: bool = True, bc_kwargs: dict | None = None, **critic_kwargs) -> "DR":
         """Cut the complete episodes at H, evaluate the behavior log-density once (cloning it when `behavior` is
         None, with `key`) and prepare the critic data; critics train in `estimate`."""
         check_inputs(transitions, target_policy, task)
@@ -70,7 +75,8 @@ class DR(BatchedEstimator):
         episodes = logged_episodes(transitions, horizon)
         behavior_log_prob = episode_log_prob(behavior_policy, behavior_params, episodes)
         return cls(CriticData.from_transitions(transitions), episodes, behavior_log_prob, target_policy, config,
-                   gamma=gamma, log_ratio_clip=log_ratio_clip, n_action_samples=n_action_samples, resample=resample)
+                   gamma=gamma, log_ratio_clip=log_ratio_clip, max_log_weight=max_log_weight,
+                   n_action_samples=n_action_samples, resample=resample)
 
     def model_tree(self):
         return self.data, self.episodes, self.behavior_log_prob
@@ -84,8 +90,9 @@ class DR(BatchedEstimator):
         critic = train_critics(self.config, data, gamma, self.target_policy, params, k_train)
         E, T = episodes.mask.shape
         to_go = self.config.horizon - jnp.arange(T)
-        log_w = jnp.cumsum(log_ratios(self.target_policy, params, behavior_log_prob, episodes, self.log_ratio_clip),
-                           axis=1)
+        log_w = cumulative_log_weights(
+            log_ratios(self.target_policy, params, behavior_log_prob, episodes, self.log_ratio_clip),
+            self.max_log_weight)
         w = jnp.exp(log_w)
         w_prev = jnp.exp(jnp.concatenate([jnp.zeros((E, 1)), log_w[:, :-1]], axis=1))
         weighted = discounts(T, gamma) * episodes.mask

@@ -11,12 +11,16 @@ in the denominator with its weight frozen at termination and reward 0 (the absor
 keeps WPDIS consistent when episodes terminate); the reference instead normalises over survivors only (spec §6),
 which conditions on survival. Without termination the two agree. Self-normalisation is done in log space
 (softmax of the cumulative log-weights), so large weights do not overflow; PDIS forms the weights themselves, and
-a weight beyond float32 range (e.g. unclipped ratios over a long horizon) is reported as a non-finite value.
+a weight beyond float32 range (e.g. unclipped ratios over a long horizon) is reported as a non-finite value,
+unless the cumulative log-weights are capped (`max_log_weight`, truncated importance sampling).
 
 Hyperparameters: `log_ratio_clip` — "reference" (default: PDIS (−4, 2), WPDIS (−6, 2), the reference values), a
-pair (lo, hi), or None for the unbiased, unclipped estimators. `resample` (default True): each (trial, policy)
-bootstrap-resamples the E episodes with replacement from its key; False uses every episode once. Per-sample
-values: PDIS gives one per resampled episode `[E]`; WPDIS, being self-normalised, gives the single estimate `[1]`.
+pair (lo, hi), or None for the unbiased, unclipped estimators. `max_log_weight` (default None: no cap): a cap on
+every cumulative log-weight Σ_{k≤t} ℓ_ik (`logged.cumulative_log_weights`), a number or "ionides" (½·log E); the
+per-step clip alone does not bound a product over hundreds of steps (hi = 2 over 768 steps allows e^1536).
+`resample` (default True): each (trial, policy) bootstrap-resamples the E episodes with replacement from its key;
+False uses every episode once. Per-sample values: PDIS gives one per resampled episode `[E]`; WPDIS, being
+self-normalised, gives the single estimate `[1]`.
 Assumptions: the behavior policy is known (`behavior=(policy, params)`) or behavior-cloned from the data, and both
 policies have normalised densities; timeouts are not terminals; incomplete episodes are dropped.
 """
@@ -27,8 +31,9 @@ import jax
 import jax.numpy as jnp
 
 from stitch_jax.estimators.base import BatchedEstimator, check_inputs, first_nonfinite, resolve_horizon_gamma
-from stitch_jax.estimators.logged import (check_clip, discounts, episode_log_prob, log_ratios, logged_episodes,
-                                         resample_indices, resolve_behavior)
+from stitch_jax.estimators.logged import (check_clip, check_max_log_weight, cumulative_log_weights, discounts,
+                                         episode_log_prob, log_ratios, logged_episodes, resample_indices,
+                                         resolve_behavior)
 from stitch_jax.keys import as_prng_key
 
 
@@ -39,15 +44,16 @@ class _ImportanceSampling(BatchedEstimator):
     bad_what = "episode"
 
     def __init__(self, episodes, behavior_log_prob, target_policy, *, horizon: int, gamma: float,
-                 log_ratio_clip="reference", resample: bool = True):
+                 log_ratio_clip="reference", max_log_weight=None, resample: bool = True):
         self.episodes, self.behavior_log_prob, self.target_policy = episodes, behavior_log_prob, target_policy
         self.horizon, self.gamma, self.resample = int(horizon), float(gamma), bool(resample)
         reference = isinstance(log_ratio_clip, str) and log_ratio_clip == "reference"
         self.log_ratio_clip = check_clip(self.reference_clip if reference else log_ratio_clip)
+        self.max_log_weight = check_max_log_weight(max_log_weight, episodes.n_episodes)
 
     @classmethod
     def fit(cls, transitions, target_policy, key, *, task=None, behavior=None, horizon=None, gamma=None,
-            progress: bool = True, log_ratio_clip="reference", resample: bool = True,
+            progress: bool = True, log_ratio_clip="reference", max_log_weight=None, resample: bool = True,
             bc_kwargs: dict | None = None):
         """Cut the complete episodes at H and evaluate the behavior log-density on them once. `key` is used only
         for behavior cloning (when `behavior` is None, with `bc_kwargs`)."""
@@ -60,7 +66,7 @@ class _ImportanceSampling(BatchedEstimator):
         episodes = logged_episodes(transitions, horizon)
         behavior_log_prob = episode_log_prob(behavior_policy, behavior_params, episodes)
         return cls(episodes, behavior_log_prob, target_policy, horizon=horizon, gamma=gamma,
-                   log_ratio_clip=log_ratio_clip, resample=resample)
+                   log_ratio_clip=log_ratio_clip, max_log_weight=max_log_weight, resample=resample)
 
     def model_tree(self):
         return self.episodes, self.behavior_log_prob
@@ -73,7 +79,8 @@ class _ImportanceSampling(BatchedEstimator):
         episodes, behavior_log_prob = models
         log_ratio = log_ratios(self.target_policy, params, behavior_log_prob, episodes, self.log_ratio_clip)
         index = resample_indices(key, episodes.n_episodes, self.resample)
-        return jnp.cumsum(log_ratio, axis=1)[index], episodes.rewards[index], episodes.mask[index]
+        log_w = cumulative_log_weights(log_ratio, self.max_log_weight)
+        return log_w[index], episodes.rewards[index], episodes.mask[index]
 
 
 class PDIS(_ImportanceSampling):

@@ -113,6 +113,29 @@ def log_ratios(target_policy, target_params, behavior_log_prob, episodes: Logged
     return jnp.where(episodes.mask > 0, log_ratio, 0.0)
 
 
+def cumulative_log_weights(log_ratio: jax.Array, max_log_weight) -> jax.Array:
+    """Cumulative log-weights Σ_{k≤t} ℓ_k along axis 1 of `log_ratio [E, T]`, capped at `max_log_weight` (None: not
+    capped). The cap is truncated importance sampling (Ionides 2008, J. Comput. Graph. Stat. 17(2)): weights above
+    e^max are set to e^max, which trades a bias towards the behavior for finite variance and keeps weights inside
+    float32 on long horizons."""
+    log_w = jnp.cumsum(log_ratio, axis=1)
+    return log_w if max_log_weight is None else jnp.minimum(log_w, max_log_weight)
+
+
+def check_max_log_weight(max_log_weight, n_episodes: int):
+    """`max_log_weight` as None, a finite float ≤ 80 (e^80 · rewards · steps stays inside float32), or "ionides":
+    ½·log E for E episodes, i.e. weights truncated at √E times the unit mean weight (Ionides 2008); ValueError
+    otherwise."""
+    if max_log_weight is None:
+        return None
+    if isinstance(max_log_weight, str) and max_log_weight == "ionides":
+        return 0.5 * float(np.log(n_episodes))
+    if isinstance(max_log_weight, bool) or not isinstance(max_log_weight, (int, float)) \
+            or not -np.inf < float(max_log_weight) <= 80.0:
+        raise ValueError(f"max_log_weight must be None, \"ionides\" or a finite number <= 80, got {max_log_weight!r}")
+    return float(max_log_weight)
+
+
 def check_clip(clip):
     """`clip` as None or a float pair (lo, hi) with lo < hi; ValueError otherwise."""
     if clip is None:
