@@ -495,12 +495,14 @@ def clear_run(run_dir: pathlib.Path, names) -> None:
             path.unlink()
 
 
-def run_evaluation(config: dict, run_dir, *, suite=None, registry: dict | None = None, resume: bool = False,
-                   overwrite: bool = False, strict: bool = False, progress: bool = True, figures: bool = True,
-                   log=print) -> dict:
+def run_evaluation(config: dict, run_dir, *, suite=None, data=None, registry: dict | None = None,
+                   resume: bool = False, overwrite: bool = False, strict: bool = False, progress: bool = True,
+                   figures: bool = True, log=print) -> dict:
     """Evaluate the config's estimators on its suite and write results into `run_dir` (see the module doc).
 
-    suite: an already loaded Suite (default `load_suite(config["task"], config["suite_root"])`). registry:
+    suite: an already loaded Suite (default `load_suite(config["task"], config["suite_root"])`). data: its
+    behavior dataset already regenerated, `suite.dataset(config["dataset_transitions"])` (default: regenerated
+    here; a dataset of another size is a ValueError). registry:
     {name: class} overriding or adding estimator classes. resume: keep estimators finished in `run_dir` with the
     same settings (else an existing results.json is a FileExistsError, unless `overwrite` clears the run first).
     Estimators not implemented in this checkout are skipped with a note, or raise EstimatorUnavailable when
@@ -532,7 +534,11 @@ def run_evaluation(config: dict, run_dir, *, suite=None, registry: dict | None =
         raise ValueError(f"suite is for task {suite.task.name!r}, the config for {config['task']!r}")
 
     started = time.perf_counter()
-    data = suite.dataset(config["dataset_transitions"])
+    expected = config["dataset_transitions"] or suite.recipe["dataset_transitions"]
+    if data is None:
+        data = suite.dataset(config["dataset_transitions"])
+    elif len(data) != expected:
+        raise ValueError(f"run_evaluation: data has {len(data)} transitions, the config's dataset {expected}")
     log(f"[eval] {config['task']}: {len(data)} behavior transitions ({time.perf_counter() - started:.1f} s), "
         f"{suite.n_targets} target policies, {config['trials']} trials, horizon {suite.oracle.get('horizon')}")
     state = _new_state(config, suite, len(data))

@@ -470,3 +470,44 @@ def test_keep_going_records_a_failure_and_runs_the_estimators_after_it(tmp_path,
     assert "- failing: FAILED (RuntimeError: lookup asked to fail)" in (tmp_path / "go" / "results.md").read_text()
     with pytest.raises(ValueError, match="'keep_going' must be true or false"):
         runner.validate_config({**runner.merge_config(config), "keep_going": "yes"})
+
+
+def test_a_given_dataset_is_used_as_it_is_and_one_of_another_size_refused(tmp_path):
+    """`data=` skips the regeneration: the estimator is fitted on exactly that dataset (FIT_LOG records its size)
+    and gives the estimates of a run that regenerates it; a dataset of another size than the config's is refused."""
+    config = {**base_config(["good"]), "fit": {"good": {"values": ORACLE, "noise": 5.0}}}
+    data = SUITE.dataset(1000)
+    regenerated = runner.run_evaluation(config, tmp_path / "a", registry=REGISTRY, suite=SUITE, figures=False,
+                                        **QUIET)
+    FIT_LOG.clear()
+    given = runner.run_evaluation(config, tmp_path / "b", registry=REGISTRY, suite=SUITE, data=data, figures=False,
+                                  **QUIET)
+    assert FIT_LOG[-1]["n"] == 1000
+    assert given["estimators"]["good"]["estimates"] == regenerated["estimators"]["good"]["estimates"]
+    with pytest.raises(ValueError, match="data has 500 transitions"):
+        runner.run_evaluation(config, tmp_path / "c", registry=REGISTRY, suite=SUITE, data=SUITE.dataset(500),
+                              figures=False, **QUIET)
+
+
+def test_switch_sweep_runs_each_setting_on_one_dataset(tmp_path, monkeypatch):
+    """experiments/switch_sweep.py: each setting's overrides reach its own run (its results.json config), the
+    dataset is regenerated once for all settings, and sweep.md has one named row per setting."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("switch_sweep", pathlib.Path(__file__).parents[1] / "experiments"
+                                                  / "switch_sweep.py")
+    sweep = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sweep)
+    calls = []
+    original = type(SUITE).dataset
+    monkeypatch.setattr(type(SUITE), "dataset", lambda self, n=None, key=None: calls.append(n) or original(self, n))
+    sweep.main(["--task", "pendulum", "--estimators", "naive", "--trials", "2", "--set", "dataset_transitions=1000",
+                "--no-progress", "--out", str(tmp_path), "--setting", "base", "--setting", "other_seed|seed=5"])
+    assert calls == [1000]
+    seeds = [json.loads((tmp_path / name / "results.json").read_text())["config"]["seed"]
+             for name in ("base", "other_seed")]
+    assert seeds == [0, 5]
+    rows = (tmp_path / "sweep.md").read_text().splitlines()
+    assert [row.split()[1] for row in rows] == ["base", "other_seed"]
+    with pytest.raises(SystemExit, match="must differ"):
+        sweep.main(["--task", "pendulum", "--out", str(tmp_path), "--setting", "a", "--setting", "a|seed=1"])

@@ -1,0 +1,76 @@
+"""The evaluation runner under several settings of one suite, in one process: the behavior dataset is regenerated
+once for all of them (on the 2-core CPU a hopper dataset takes ~7 min, a STITCH-OPE run with 8 samples ~5).
+
+Each setting is a name and `--set`-style overrides applied on top of the common ones; it runs
+`runner.run_evaluation` into OUT/<name>/ with `resume` (a finished setting is kept), and its first row of
+results.md is printed and appended to OUT/sweep.md:
+
+    PYTHONPATH=. .venv/bin/python experiments/switch_sweep.py --task hopper --estimators stitch --trials 1 \\
+        --set seed=1 --set fit.stitch.n_samples=8 --set fit.stitch.diffusion=.gpu-state/denoiser_hopper_s1 \\
+        --set 'fit.stitch.diffusion_overrides={}' --out runs/switches_cpu/hopper \\
+        --setting default --setting 'score_in_clip|fit.stitch.guidance.score_in_clip=true'
+
+`--setting 'NAME|KEY=VALUE|KEY=VALUE ...'` (repeatable, run in order; NAME alone = the common settings). The
+common arguments are those of `python -m stitch_jax evaluate`.
+"""
+
+import argparse
+import pathlib
+
+from stitch_jax import cli, runner
+from stitch_jax.suites.load import load_suite
+
+
+def parse_setting(text: str) -> tuple:
+    """'NAME|KEY=VALUE|...' -> (NAME, [(KEY, VALUE), ...])."""
+    name, *assignments = [part.strip() for part in text.split("|")]
+    if not name or "/" in name:
+        raise argparse.ArgumentTypeError(f"--setting needs a name without '/' first, got {text!r}")
+    return name, [cli.parse_assignment(a) for a in assignments if a]
+
+
+def first_table_rows(markdown: str) -> list:
+    """The body rows (header and rule dropped) of the first markdown table in `markdown`."""
+    lines = markdown.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    end = next((i for i in range(start, len(lines)) if not lines[i].startswith("|")), len(lines))
+    return lines[start + 2:end]
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    cli.add_evaluate_arguments(p)
+    p.add_argument("--setting", dest="settings", action="append", required=True, type=parse_setting,
+                   help="'NAME|KEY=VALUE|...' (repeatable)")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    names = [name for name, _ in args.settings]
+    if len(set(names)) != len(names):
+        raise SystemExit(f"--setting names must differ, got {names}")
+    common = cli.eval_config_from_args(args)
+    configs = {}
+    for name, assignments in args.settings:
+        config = common
+        for key, text in assignments:
+            config = runner.apply_override(config, key, text)
+        configs[name] = config
+    out = pathlib.Path(args.out or f"runs/switch_sweep/{args.task}")
+    out.mkdir(parents=True, exist_ok=True)
+    suite = load_suite(common["task"], common["suite_root"])
+    data = suite.dataset(common["dataset_transitions"])
+    for name, config in configs.items():
+        print(f"== {name}", flush=True)
+        runner.run_evaluation(config, out / name, suite=suite, data=data, resume=True,
+                              strict=args.estimators is not None, progress=not args.no_progress)
+        rows = first_table_rows((out / name / "results.md").read_text())
+        with open(out / "sweep.md", "a") as f:
+            for row in rows:
+                print(f"| {name} {row[2:]}", file=f)
+                print(f"| {name} {row[2:]}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
