@@ -56,11 +56,15 @@ def main(argv=None):
         config = common
         for key, text in assignments:
             config = runner.apply_override(config, key, text)
+        for key in ("task", "dataset_transitions", "dataset_seed"):
+            if config[key] != common[key]:
+                raise SystemExit(f"--setting {name!r} changes {key!r}: the settings share one dataset; set it with "
+                                 f"--set for all of them")
         configs[name] = config
     out = pathlib.Path(args.out or f"runs/switch_sweep/{args.task}")
     out.mkdir(parents=True, exist_ok=True)
     suite = load_suite(common["task"], common["suite_root"])
-    data = suite.dataset(common["dataset_transitions"])
+    data = suite.dataset(common["dataset_transitions"], key=runner.dataset_key(suite, common["dataset_seed"]))
     for name, config in configs.items():
         print(f"== {name}", flush=True)
         runner.run_evaluation(config, out / name, suite=suite, data=data, resume=True,

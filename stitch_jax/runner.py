@@ -26,7 +26,9 @@ raised; with `keep_going` (sequential or parallel) the failure is recorded and t
 estimators, ending normally (a long GPU benchmark keeps what the others measure; results.md lists the failure). (The workers import the main module: a script that runs jobs > 1 needs `if __name__ == "__main__":`.)
 
 Config (JSON; `DEFAULTS` lists every key): task, suite_root, seed, trials, top_k, dataset_transitions (None: the
-suite's recipe), estimators (names, in order), fit ({name: fit keywords}), figures ({rollout_samples,
+suite's recipe), dataset_seed (None: the suite's own dataset stream, the data every committed result used; an int k:
+another behavior dataset of the same policy, drawn from `fold_in(stream_key(recipe seed, "dataset"), k + 1)`, for
+tuning on data other than the reported dataset), estimators (names, in order), fit ({name: fit keywords}), figures ({rollout_samples,
 rollout_dims}), jobs (estimators run at once, default 1), keep_going (bool, default false: see above), description. Fit keywords are JSON, converted for every
 estimator where they name a model: `diffusion` as a path to a DiffusionConfig JSON (trained here, resumable;
 `diffusion_overrides` replaces fields) or to a trained run directory (loaded), or the name of an estimator earlier
@@ -34,8 +36,9 @@ in the run whose denoiser is reused (e.g. DWM on STITCH's window model: `"diffus
 `guidance` as a dict of GuidanceConfig fields and `sampler` as a dict of SamplerConfig fields (e.g.
 `{"method": "ddim", "steps": 8}`).
 
-Keys: one run seed; estimator `name` uses `fold_in(PRNGKey(seed), crc32(name))`, split by purpose (fit, estimate,
-denoiser, figures) with `fold_in`, so its numbers do not depend on which other estimators are selected.
+Keys: one run seed (it does not change the dataset: `dataset_seed` does); estimator `name` uses
+`fold_in(PRNGKey(seed), crc32(name))`, split by purpose (fit, estimate, denoiser, figures) with `fold_in`, so its
+numbers do not depend on which other estimators are selected.
 """
 
 from __future__ import annotations
@@ -74,13 +77,14 @@ DEFAULTS = {
     "trials": 5,
     "top_k": 2,
     "dataset_transitions": None,
+    "dataset_seed": None,
     "estimators": list(ESTIMATOR_NAMES),
     "fit": {},
     "figures": {"rollout_samples": 4, "rollout_dims": [0, 1, 2]},
     "jobs": 1,
     "keep_going": False,
 }
-RUN_KEYS = ("task", "seed", "trials", "top_k", "dataset_transitions")
+RUN_KEYS = ("task", "seed", "trials", "top_k", "dataset_transitions", "dataset_seed")
 """Settings shared by every estimator of a run: a resumed run must match them."""
 METRICS = (("log_rmse", "Log-RMSE", min), ("spearman", "Spearman", max), ("regret_at_1", "Regret@1", min))
 """results.md columns: summary key, header, and which end is best."""
@@ -144,6 +148,9 @@ def validate_config(config: dict) -> dict:
         raise ValueError(f"eval config 'seed' must be an int, got {config['seed']!r}")
     if config["dataset_transitions"] is not None:
         _positive_int(config, "dataset_transitions")
+    seed = config["dataset_seed"]
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
+        raise ValueError(f"eval config 'dataset_seed' must be null or an int >= 0, got {seed!r}")
     names = config["estimators"]
     if isinstance(names, str) or not isinstance(names, list) or not names:
         raise ValueError(f"eval config 'estimators' must be a non-empty list of names, got {names!r}")
@@ -268,6 +275,16 @@ def resolve_estimator(name: str, registry: dict | None = None):
         raise EstimatorUnavailable(f"estimator {name!r} is not implemented in this checkout's stitch_jax.estimators "
                                    f"(found: {', '.join(sorted(classes)) or 'none'})")
     return classes[name]
+
+
+def dataset_key(suite, dataset_seed):
+    """The key of the behavior dataset: None for the suite's own stream (`Suite.dataset`'s default), else
+    `fold_in(stream_key(recipe seed, "dataset"), dataset_seed + 1)`."""
+    from stitch_jax.suites.recipe import stream_key
+
+    if dataset_seed is None:
+        return None
+    return jax.random.fold_in(stream_key(suite.recipe["seed"], "dataset"), int(dataset_seed) + 1)
 
 
 def estimator_key(seed: int, name: str, purpose: str):
@@ -501,8 +518,8 @@ def run_evaluation(config: dict, run_dir, *, suite=None, data=None, registry: di
     """Evaluate the config's estimators on its suite and write results into `run_dir` (see the module doc).
 
     suite: an already loaded Suite (default `load_suite(config["task"], config["suite_root"])`). data: its
-    behavior dataset already regenerated, `suite.dataset(config["dataset_transitions"])` (default: regenerated
-    here; a dataset of another size is a ValueError). registry:
+    behavior dataset already regenerated, `suite.dataset(config["dataset_transitions"], key=dataset_key(suite,
+    config["dataset_seed"]))` (default: regenerated here; a dataset of another size is a ValueError). registry:
     {name: class} overriding or adding estimator classes. resume: keep estimators finished in `run_dir` with the
     same settings (else an existing results.json is a FileExistsError, unless `overwrite` clears the run first).
     Estimators not implemented in this checkout are skipped with a note, or raise EstimatorUnavailable when
@@ -536,7 +553,7 @@ def run_evaluation(config: dict, run_dir, *, suite=None, data=None, registry: di
     started = time.perf_counter()
     expected = config["dataset_transitions"] or suite.recipe["dataset_transitions"]
     if data is None:
-        data = suite.dataset(config["dataset_transitions"])
+        data = suite.dataset(config["dataset_transitions"], key=dataset_key(suite, config["dataset_seed"]))
     elif len(data) != expected:
         raise ValueError(f"run_evaluation: data has {len(data)} transitions, the config's dataset {expected}")
     log(f"[eval] {config['task']}: {len(data)} behavior transitions ({time.perf_counter() - started:.1f} s), "

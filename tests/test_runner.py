@@ -511,3 +511,22 @@ def test_switch_sweep_runs_each_setting_on_one_dataset(tmp_path, monkeypatch):
     assert [row.split()[1] for row in rows] == ["base", "other_seed"]
     with pytest.raises(SystemExit, match="must differ"):
         sweep.main(["--task", "pendulum", "--out", str(tmp_path), "--setting", "a", "--setting", "a|seed=1"])
+
+
+def test_dataset_seed_draws_another_dataset_of_the_same_behavior(tmp_path):
+    """dataset_seed None is the suite's own dataset; 0 and 1 give two other datasets (different observations);
+    a bad value is refused and a run cannot be resumed with another dataset_seed."""
+    own = SUITE.dataset(1000)
+    same = SUITE.dataset(1000, key=runner.dataset_key(SUITE, None))
+    np.testing.assert_array_equal(np.asarray(own.observations), np.asarray(same.observations))
+    first, second = (SUITE.dataset(1000, key=runner.dataset_key(SUITE, k)) for k in (0, 1))
+    for a, b in ((own, first), (own, second), (first, second)):
+        assert not np.allclose(np.asarray(a.observations), np.asarray(b.observations))
+    for bad in (-1, "1", True, 1.5):
+        with pytest.raises(ValueError, match="dataset_seed"):
+            runner.validate_config(runner.merge_config({**base_config(["good"]), "dataset_seed": bad}))
+    config = {**base_config(["good"]), "dataset_seed": 1}
+    runner.run_evaluation(config, tmp_path, registry=REGISTRY, suite=SUITE, figures=False, **QUIET)
+    with pytest.raises(ValueError, match="dataset_seed"):
+        runner.run_evaluation({**config, "dataset_seed": 2}, tmp_path, registry=REGISTRY, suite=SUITE,
+                              resume=True, figures=False, **QUIET)
