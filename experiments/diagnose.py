@@ -89,6 +89,8 @@ def trace_chunk(diffusion, cond_states, key, target_score, behavior_score, guida
         return x.at[:, 0, :S].set(cond)
 
     reconstruct = guidance.enabled and guidance.reconstruction_scale > 0
+    if guidance.enabled and guidance.guide_x0:
+        raise ValueError("trace_chunk does not trace GuidanceConfig.guide_x0 (guidance of x̂₀); diagnose without it")
 
     def step(x, inputs):
         t, z = inputs

@@ -6,6 +6,7 @@ DDPM (the default, `SamplerConfig()`: every one of the D training steps):
     for t = D-1 .. 0 (one lax.scan step each, schedule arrays indexed by t):
         μ, σ = posterior mean / std of x_{t-1} given x_t      (denoise_mean; x̂₀ not clipped)
         m = guide_actions(U(μ))                              (raw units; s_0 re-imposed)
+        (GuidanceConfig.guide_x0: the guide moves U(x̂₀) instead, before the clip, and μ is formed from it: m = U(μ))
         (reconstruction guidance, GuidanceConfig.reconstruction_scale > 0: N(m) += its push, see reconstruction.py)
         x = N(m) + σ·z,  z ~ N(0, I), no noise at t = 0;  x[:, 0, :S] = c
     return U(x) with row 0's state set to the raw conditioning state exactly
@@ -162,6 +163,11 @@ def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score |
     if reconstruct and sampler.clip_denoised:
         raise ValueError("x̂₀ clipping (SamplerConfig.clip_denoised) is not implemented with reconstruction guidance "
                          "(GuidanceConfig.reconstruction_scale > 0)")
+    guide_x0 = guidance.enabled and guidance.guide_x0
+    if guide_x0 and (reconstruct or sampler.method != "ddpm"):
+        raise ValueError(f"guidance of the clean estimate (GuidanceConfig.guide_x0) needs the DDPM sampler without "
+                         f"reconstruction guidance, got method {sampler.method!r}, reconstruction_scale "
+                         f"{guidance.reconstruction_scale}")
     if reconstruct and sampler.method != "ddpm":
         raise ValueError(f"reconstruction guidance (GuidanceConfig.reconstruction_scale > 0) needs the DDPM sampler, "
                          f"got method {sampler.method!r}")
@@ -193,6 +199,10 @@ def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score |
         if reconstruct:
             mu, sigma, push = reconstruction_step(diffusion, x, t, cond_states, target_score, behavior_score, guidance)
             x = guide(mu, t, None) + push + jnp.where(t > 0, sigma, 0.0) * noise
+        elif guide_x0:
+            mu, sigma = denoise_mean(model, params, schedule, x, jnp.full((n,), t, jnp.int32), predict_epsilon,
+                                     x0_clip=x0_clip, x0_guide=lambda x0: guide(x0, t, None))
+            x = mu + jnp.where(t > 0, sigma, 0.0) * noise
         else:
             mu, sigma = denoise_mean(model, params, schedule, x, jnp.full((n,), t, jnp.int32), predict_epsilon,
                                      x0_clip=x0_clip)
