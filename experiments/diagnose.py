@@ -69,8 +69,9 @@ def _row_norm(x):
     return jnp.linalg.norm(x, axis=-1)
 
 
-def trace_chunk(diffusion, cond_states, key, target_score, behavior_score, guidance, is_terminal=None):
-    """`sample_chunk` (DDPM) with a record of every denoising step.
+def trace_chunk(diffusion, cond_states, key, target_score, behavior_score, guidance, is_terminal=None, x0_bounds=None):
+    """`sample_chunk` (DDPM) with a record of every denoising step; `x0_bounds [2, S+A]` (raw) clips x̂₀ as the
+    sampler's `clip_denoised` does (None: no clip).
 
     Returns (window [n, T, S+A] raw, equal to `sample_chunk`'s for the same key; stats {name: [D, n]} in loop order
     (entry k is step t = D−1−k), each averaged over the chunk's rows; `score_beyond` / `score_inside` as sums
@@ -89,6 +90,9 @@ def trace_chunk(diffusion, cond_states, key, target_score, behavior_score, guida
         return x.at[:, 0, :S].set(cond)
 
     reconstruct = guidance.enabled and guidance.reconstruction_scale > 0
+    x0_clip = None if x0_bounds is None else normalizer.normalize(jnp.asarray(x0_bounds, jnp.float32))
+    if reconstruct and x0_clip is not None:
+        raise ValueError("x̂₀ clipping is not implemented with reconstruction guidance (as in the sampler)")
     if guidance.enabled and guidance.guide_x0:
         raise ValueError("trace_chunk does not trace GuidanceConfig.guide_x0 (guidance of x̂₀); diagnose without it")
 
@@ -98,7 +102,7 @@ def trace_chunk(diffusion, cond_states, key, target_score, behavior_score, guida
             mu, sigma, push = reconstruction_step(diffusion, x, t, cond_states, target_score, behavior_score, guidance)
         else:
             mu, sigma = denoise_mean(model, params, schedule, x, jnp.full((n,), t, jnp.int32),
-                                     diffusion.config.predict_epsilon)
+                                     diffusion.config.predict_epsilon, x0_clip=x0_clip)
             push = jnp.zeros_like(mu)
         raw_mu = normalizer.unnormalize(mu)
         raw_x = normalizer.unnormalize(x)
@@ -144,7 +148,7 @@ def trace_chunk(diffusion, cond_states, key, target_score, behavior_score, guida
 
 
 def trace_stitch(diffusion, init_states, key, T_gen: int, target_score, behavior_score, guidance,
-                 is_terminal=None):
+                 is_terminal=None, x0_bounds=None):
     """`stitch` with `trace_chunk`: the same rollouts for the same key, plus a record of where they end.
 
     Returns (Rollouts, stats {name: [C, D]} summed over the samples alive at each chunk's start, weights [C] (how
@@ -159,7 +163,7 @@ def trace_stitch(diffusion, init_states, key, T_gen: int, target_score, behavior
         cond, alive, cond_onset, first = carry
         chunk_key = inputs
         window, stats, onset = trace_chunk(diffusion, cond, chunk_key, target_score, behavior_score, guidance,
-                                           is_terminal)
+                                           is_terminal, x0_bounds)
         rows = window[:, :T - 1]
         healthy = (jnp.ones(rows.shape[:2], bool) if is_terminal is None
                    else jnp.logical_not(is_terminal(rows[..., :S])))
@@ -194,6 +198,7 @@ def traced_program(estimator):
     sampler = getattr(est, "sampler", None)
     if sampler is not None and getattr(sampler, "method", "ddpm") != "ddpm":
         raise ValueError(f"the traced sampler reproduces DDPM chunks only; this estimator samples with {sampler}")
+    x0_bounds = sampler.x0_bounds if sampler is not None and sampler.clip_denoised else None
     rebuild = est._program_state()[1]
 
     def one(model_arrays, dynamic, params, key):
@@ -202,7 +207,8 @@ def traced_program(estimator):
         guidance, gamma = dynamic[0], dynamic[-1]
         init, k_stitch, target_score, behavior_score = est.stitch_inputs(models, params, key)
         rollouts, stats, weights, position, onset = trace_stitch(diffusion, init, k_stitch, est.T_gen, target_score,
-                                                                 behavior_score, guidance, est.is_terminal)
+                                                                 behavior_score, guidance, est.is_terminal,
+                                                                 x0_bounds)
         rewards = reward.predict(rollouts.states, rollouts.actions)
         returns = discounted_returns(rewards, rollouts.alive, gamma, reference=est.returns == "reference")
         return dict(rollouts=rollouts, rewards=rewards, returns=returns, stats=stats, weights=weights,

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One GPU-machine call of the issue-12 accuracy switches on a suite, with the evaluation runner, STITCH-OPE only, on
+# One GPU-machine call of the issue-12 accuracy switches (against the eval config, whose MJX sampler clips x̂₀) on a suite, with the evaluation runner, STITCH-OPE only, on
 # the tuning dataset seed (default 1; the benchmark reports seed 0). The first setting trains the eval config's
 # denoiser; the others load it. Each setting's run dir is kept, so a call cut short keeps the settings it finished:
 #   bash experiments/gpu_switches.sh OUT SECONDS task [seed]
@@ -16,11 +16,11 @@ exported=".gpu-state/denoiser_${task}_s${seed}"
 [ -d "$exported/model" ] && denoiser=$exported
 settings=(
   "default|"
-  "clip_denoised|--set fit.stitch.sampler={\"clip_denoised\":true}"
-  "clip_denoised+score_in_clip|--set fit.stitch.sampler={\"clip_denoised\":true} --set fit.stitch.guidance.score_in_clip=true"
+  "reference_sampler|--set fit.stitch.sampler={}"
+  "guide_x0|--set fit.stitch.guidance.guide_x0=true"
   "unguided|--set fit.stitch.guidance.k_guide=0"
-  "score_in_clip|--set fit.stitch.guidance.score_in_clip=true"
-  "reconstruction_0.3+score_in_clip|--set fit.stitch.guidance.reconstruction_scale=0.3 --set fit.stitch.guidance.score_in_clip=true"
+  "unguided+reference_sampler|--set fit.stitch.guidance.k_guide=0 --set fit.stitch.sampler={}"
+  "reconstruction_0.3|--set fit.stitch.sampler={} --set fit.stitch.guidance.reconstruction_scale=0.3"
 )
 for entry in "${settings[@]}"; do
   name=${entry%%|*}; args=${entry#*|}; left=$(( end - SECONDS ))
