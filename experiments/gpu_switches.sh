@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# One GPU-machine call of the issue-12 accuracy switches (against the eval config, whose MJX sampler clips x̂₀) on a suite, with the evaluation runner, STITCH-OPE only, on
-# the tuning dataset seed (default 1; the benchmark reports seed 0). The first setting trains the eval config's
+# One GPU-machine call of the issue-12 accuracy switches (against the eval config, whose MJX sampler clips x̂₀) on a
+# suite, with the evaluation runner, STITCH-OPE only, on the tuning run seed (default 1: the same dataset, other
+# denoiser and sampling keys; the benchmark reports seed 0). The first setting trains the eval config's
 # denoiser; the others load it. Each setting's run dir is kept, so a call cut short keeps the settings it finished:
 #   bash experiments/gpu_switches.sh OUT SECONDS task [seed]
 # Returns OUT/switches_<task>.tgz (runs/switches/<task>/*/results.{json,md}; unpack at the repo root),
