@@ -419,7 +419,7 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     suite = load_suite(config["task"], config["suite_root"])
     started = time.perf_counter()
-    data = suite.dataset(config["dataset_transitions"], key=runner.dataset_key(suite, config["dataset_seed"]))
+    data = runner.config_dataset(suite, config)
     print(f"[benchmark] {args.task} on {jax.devices()[0].device_kind}: {len(data)} transitions "
           f"({time.perf_counter() - started:.1f} s), phases {phases}", flush=True)
     for phase in phases:

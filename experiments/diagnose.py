@@ -374,7 +374,7 @@ def diagnose(config, out, *, work_dir, n_real=None, progress=True, log=print) ->
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     suite = load_suite(config["task"], config["suite_root"])
-    data = suite.dataset(config["dataset_transitions"], key=runner.dataset_key(suite, config["dataset_seed"]))
+    data = runner.config_dataset(suite, config)
     started = time.perf_counter()
     est = build_estimator(config, data, suite, work_dir, progress)
     log(f"[diagnose] fitted StitchOPE in {time.perf_counter() - started:.1f} s")

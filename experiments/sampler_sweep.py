@@ -66,7 +66,7 @@ def main(argv=None):
     out = pathlib.Path(args.out or f"runs/sampler_sweep/{args.task}")
     out.mkdir(parents=True, exist_ok=True)
     suite = load_suite(config["task"], config["suite_root"])
-    data = suite.dataset(config["dataset_transitions"], key=runner.dataset_key(suite, config["dataset_seed"]))
+    data = runner.config_dataset(suite, config)
     seed, trials, settings = config["seed"], config["trials"], dict(config["fit"].get("stitch", {}))
     if "sampler" in settings:
         raise SystemExit("--samplers sets the sampler; drop fit.stitch.sampler from the config")

@@ -64,7 +64,7 @@ def main(argv=None):
     out = pathlib.Path(args.out or f"runs/switch_sweep/{args.task}")
     out.mkdir(parents=True, exist_ok=True)
     suite = load_suite(common["task"], common["suite_root"])
-    data = suite.dataset(common["dataset_transitions"], key=runner.dataset_key(suite, common["dataset_seed"]))
+    data = runner.config_dataset(suite, common)
     for name, config in configs.items():
         print(f"== {name}", flush=True)
         runner.run_evaluation(config, out / name, suite=suite, data=data, resume=True,

@@ -23,18 +23,19 @@ parent, which writes the results as each estimator finishes. Every estimator has
 estimates are those of the sequential run (jobs 1, the default); the files list the estimators in config order
 either way. When one fails, no other starts, the running ones finish (and are saved), and then the error is
 raised; with `keep_going` (sequential or parallel) the failure is recorded and the run goes on with the other
-estimators, ending normally (a long GPU benchmark keeps what the others measure; results.md lists the failure). (The workers import the main module: a script that runs jobs > 1 needs `if __name__ == "__main__":`.)
+estimators, ending normally (a long GPU benchmark keeps what the others measure; results.md lists the failure).
+(The workers import the main module: a script that runs jobs > 1 needs `if __name__ == "__main__":`.)
 
 Config (JSON; `DEFAULTS` lists every key): task, suite_root, seed, trials, top_k, dataset_transitions (None: the
-suite's recipe), dataset_seed (None: the suite's own dataset stream, the data every committed result used; an int k:
-another behavior dataset of the same policy, drawn from `fold_in(stream_key(recipe seed, "dataset"), k + 1)`, for
-tuning on data other than the reported dataset), estimators (names, in order), fit ({name: fit keywords}), figures ({rollout_samples,
-rollout_dims}), jobs (estimators run at once, default 1), keep_going (bool, default false: see above), description. Fit keywords are JSON, converted for every
-estimator where they name a model: `diffusion` as a path to a DiffusionConfig JSON (trained here, resumable;
-`diffusion_overrides` replaces fields) or to a trained run directory (loaded), or the name of an estimator earlier
-in the run whose denoiser is reused (e.g. DWM on STITCH's window model: `"diffusion": "stitch"`, jobs 1 only);
-`guidance` as a dict of GuidanceConfig fields and `sampler` as a dict of SamplerConfig fields (e.g.
-`{"method": "ddim", "steps": 8}`).
+suite's recipe), dataset_seed (None: the suite's own dataset stream, the data every committed result used; an
+int k: another behavior dataset of the same policy, drawn from `fold_in(stream_key(recipe seed, "dataset"), k + 1)`,
+for tuning on data other than the reported dataset), estimators (names, in order), fit ({name: fit keywords}),
+figures ({rollout_samples, rollout_dims}), jobs (estimators run at once, default 1), keep_going (bool, default
+false: see above), description. Fit keywords are JSON, converted for every estimator where they name a model:
+`diffusion` as a path to a DiffusionConfig JSON (trained here, resumable; `diffusion_overrides` replaces fields)
+or to a trained run directory (loaded), or the name of an estimator earlier in the run whose denoiser is reused
+(e.g. DWM on STITCH's window model: `"diffusion": "stitch"`, jobs 1 only); `guidance` as a dict of GuidanceConfig
+fields and `sampler` as a dict of SamplerConfig fields (e.g. `{"method": "ddim", "steps": 8}`).
 
 Keys: one run seed (it does not change the dataset: `dataset_seed` does); estimator `name` uses
 `fold_in(PRNGKey(seed), crc32(name))`, split by purpose (fit, estimate, denoiser, figures) with `fold_in`, so its
@@ -287,6 +288,12 @@ def dataset_key(suite, dataset_seed):
     return jax.random.fold_in(stream_key(suite.recipe["seed"], "dataset"), int(dataset_seed) + 1)
 
 
+def config_dataset(suite, config: dict):
+    """The behavior dataset of a merged eval config: `config["dataset_transitions"]` rows of the stream that
+    `config["dataset_seed"]` selects (`dataset_key`)."""
+    return suite.dataset(config["dataset_transitions"], key=dataset_key(suite, config["dataset_seed"]))
+
+
 def estimator_key(seed: int, name: str, purpose: str):
     """The key of `purpose` ("fit", "estimate", "denoiser", "figures") for estimator `name` under run `seed`."""
     base = jax.random.fold_in(jax.random.PRNGKey(seed), zlib.crc32(name.encode()) & 0x7FFFFFFF)
@@ -518,8 +525,8 @@ def run_evaluation(config: dict, run_dir, *, suite=None, data=None, registry: di
     """Evaluate the config's estimators on its suite and write results into `run_dir` (see the module doc).
 
     suite: an already loaded Suite (default `load_suite(config["task"], config["suite_root"])`). data: its
-    behavior dataset already regenerated, `suite.dataset(config["dataset_transitions"], key=dataset_key(suite,
-    config["dataset_seed"]))` (default: regenerated here; a dataset of another size is a ValueError). registry:
+    behavior dataset already regenerated, `config_dataset(suite, config)` (default: regenerated here; a dataset of
+    another size is a ValueError). registry:
     {name: class} overriding or adding estimator classes. resume: keep estimators finished in `run_dir` with the
     same settings (else an existing results.json is a FileExistsError, unless `overwrite` clears the run first).
     Estimators not implemented in this checkout are skipped with a note, or raise EstimatorUnavailable when
@@ -553,7 +560,7 @@ def run_evaluation(config: dict, run_dir, *, suite=None, data=None, registry: di
     started = time.perf_counter()
     expected = config["dataset_transitions"] or suite.recipe["dataset_transitions"]
     if data is None:
-        data = suite.dataset(config["dataset_transitions"], key=dataset_key(suite, config["dataset_seed"]))
+        data = config_dataset(suite, config)
     elif len(data) != expected:
         raise ValueError(f"run_evaluation: data has {len(data)} transitions, the config's dataset {expected}")
     log(f"[eval] {config['task']}: {len(data)} behavior transitions ({time.perf_counter() - started:.1f} s), "

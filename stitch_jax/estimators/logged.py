@@ -123,9 +123,9 @@ def cumulative_log_weights(log_ratio: jax.Array, max_log_weight) -> jax.Array:
 
 
 def check_max_log_weight(max_log_weight, n_episodes: int):
-    """`max_log_weight` as None, a finite float ≤ 80 (e^80 · rewards · steps stays inside float32), or "ionides":
-    ½·log E for E episodes, i.e. weights truncated at √E times the unit mean weight (Ionides 2008); ValueError
-    otherwise."""
+    """`max_log_weight` as None, a finite float ≤ 80 (e^80 ≈ 5.5e34 leaves float32 room, 3.4e38, for an episode's
+    Σ|r_t| up to ~6000), or "ionides": ½·log E for E episodes, i.e. weights truncated at √E times the unit mean
+    weight (Ionides 2008); ValueError otherwise."""
     if max_log_weight is None:
         return None
     if isinstance(max_log_weight, str) and max_log_weight == "ionides":
