@@ -500,7 +500,7 @@ def test_switch_sweep_runs_each_setting_on_one_dataset(tmp_path, monkeypatch):
     spec.loader.exec_module(sweep)
     calls = []
     original = type(SUITE).dataset
-    monkeypatch.setattr(type(SUITE), "dataset", lambda self, n=None, key=None: calls.append(n) or original(self, n))
+    monkeypatch.setattr(type(SUITE), "dataset", lambda self, n=None, key=None: calls.append(n) or original(self, n, key))
     sweep.main(["--task", "pendulum", "--estimators", "naive", "--trials", "2", "--set", "dataset_transitions=1000",
                 "--no-progress", "--out", str(tmp_path), "--setting", "base", "--setting", "other_seed|seed=5"])
     assert calls == [1000]
