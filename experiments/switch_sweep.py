@@ -11,13 +11,16 @@ results.md is printed and appended to OUT/sweep.md:
         --setting default --setting 'score_in_clip|fit.stitch.guidance.score_in_clip=true'
 
 `--setting 'NAME|KEY=VALUE|KEY=VALUE ...'` (repeatable, run in order; NAME alone = the common settings). The
-common arguments are those of `python -m stitch_jax evaluate`.
+common arguments are those of `python -m stitch_jax evaluate`. With `--share-denoiser`, STITCH-OPE's denoiser is
+trained once, by the first setting, into OUT/<first>/stitch/denoiser, and every later setting with the same seed and
+the same denoiser settings (`fit.stitch.diffusion`, `fit.stitch.diffusion_overrides`) loads it from there; a setting
+that changes either trains its own.
 """
 
 import argparse
 import pathlib
 
-from stitch_jax import cli, runner
+from stitch_jax import cli, paths, runner
 from stitch_jax.suites.load import load_suite
 
 
@@ -37,11 +40,26 @@ def first_table_rows(markdown: str) -> list:
     return lines[start + 2:end]
 
 
+def shared_denoiser(config: dict, first: dict, first_dir: pathlib.Path) -> dict:
+    """`config` loading the STITCH-OPE denoiser trained by the `first` setting's run in `first_dir`, when both train
+    the same one (same seed, diffusion and diffusion_overrides) and the first trains it (its diffusion is a config
+    file, not an already trained run directory); else `config` unchanged."""
+    mine, theirs = config["fit"].get("stitch", {}), first["fit"].get("stitch", {})
+    same = (config["seed"] == first["seed"] and mine.get("diffusion") == theirs.get("diffusion")
+            and mine.get("diffusion_overrides") == theirs.get("diffusion_overrides"))
+    if not same or "diffusion" not in mine or not paths.resolve(mine["diffusion"]).is_file():
+        return config
+    stitch = {**mine, "diffusion": str(first_dir / "stitch" / "denoiser"), "diffusion_overrides": {}}
+    return {**config, "fit": {**config["fit"], "stitch": stitch}}
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     cli.add_evaluate_arguments(p)
     p.add_argument("--setting", dest="settings", action="append", required=True, type=parse_setting,
                    help="'NAME|KEY=VALUE|...' (repeatable)")
+    p.add_argument("--share-denoiser", action="store_true",
+                   help="later settings load the STITCH-OPE denoiser that the first setting trained")
     return p.parse_args(argv)
 
 
@@ -65,7 +83,10 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     suite = load_suite(common["task"], common["suite_root"])
     data = runner.config_dataset(suite, common)
+    first = names[0]
     for name, config in configs.items():
+        if args.share_denoiser and name != first:
+            config = shared_denoiser(config, configs[first], out / first)
         print(f"== {name}", flush=True)
         runner.run_evaluation(config, out / name, suite=suite, data=data, resume=True,
                               strict=args.estimators is not None, progress=not args.no_progress)

@@ -489,15 +489,21 @@ def test_a_given_dataset_is_used_as_it_is_and_one_of_another_size_refused(tmp_pa
                               figures=False, **QUIET)
 
 
-def test_switch_sweep_runs_each_setting_on_one_dataset(tmp_path, monkeypatch):
-    """experiments/switch_sweep.py: each setting's overrides reach its own run (its results.json config), the
-    dataset is regenerated once for all settings, and sweep.md has one named row per setting."""
+def _load_switch_sweep():
+    """experiments/switch_sweep.py as a module."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("switch_sweep", pathlib.Path(__file__).parents[1] / "experiments"
                                                   / "switch_sweep.py")
     sweep = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(sweep)
+    return sweep
+
+
+def test_switch_sweep_runs_each_setting_on_one_dataset(tmp_path, monkeypatch):
+    """experiments/switch_sweep.py: each setting's overrides reach its own run (its results.json config), the
+    dataset is regenerated once for all settings, and sweep.md has one named row per setting."""
+    sweep = _load_switch_sweep()
     calls = []
     original = type(SUITE).dataset
     monkeypatch.setattr(type(SUITE), "dataset", lambda self, n=None, key=None: calls.append(n) or original(self, n, key))
@@ -511,6 +517,33 @@ def test_switch_sweep_runs_each_setting_on_one_dataset(tmp_path, monkeypatch):
     assert [row.split()[1] for row in rows] == ["base", "other_seed"]
     with pytest.raises(SystemExit, match="must differ"):
         sweep.main(["--task", "pendulum", "--out", str(tmp_path), "--setting", "a", "--setting", "a|seed=1"])
+
+
+def test_switch_sweep_share_denoiser_points_later_settings_at_the_first_ones(tmp_path, monkeypatch):
+    """--share-denoiser: a later setting with the first's seed and denoiser settings loads the first's trained
+    denoiser dir (no overrides); one with another seed or other diffusion_overrides keeps its own training; without
+    the flag every setting keeps its own."""
+    sweep = _load_switch_sweep()
+    seen = {}
+
+    def fake_run(config, run_dir, **kwargs):
+        seen[pathlib.Path(run_dir).name] = config["fit"]["stitch"]
+        pathlib.Path(run_dir).mkdir(parents=True, exist_ok=True)
+        (pathlib.Path(run_dir) / "results.md").write_text("| a | b |\n|---|---|\n| stitch | 1 |\n")
+
+    monkeypatch.setattr(sweep.runner, "run_evaluation", fake_run)
+    monkeypatch.setattr(type(SUITE), "dataset", lambda self, n=None, key=None: None)
+    common = ["--task", "pendulum", "--estimators", "stitch", "--no-progress", "--out", str(tmp_path),
+              "--setting", "first", "--setting", "scale|fit.stitch.guidance.action_scale=0.5",
+              "--setting", "seed|seed=3", "--setting", "longer|fit.stitch.diffusion_overrides={\"steps\": 9}"]
+    sweep.main(common + ["--share-denoiser"])
+    config_file = seen["first"]["diffusion"]
+    assert config_file.endswith(".json")
+    assert seen["scale"]["diffusion"] == str(tmp_path / "first" / "stitch" / "denoiser")
+    assert seen["scale"]["diffusion_overrides"] == {} and seen["scale"]["guidance"]["action_scale"] == 0.5
+    assert seen["seed"]["diffusion"] == config_file and seen["longer"]["diffusion"] == config_file
+    sweep.main(common)
+    assert seen["scale"]["diffusion"] == config_file
 
 
 def test_dataset_seed_draws_another_dataset_of_the_same_behavior(tmp_path):
