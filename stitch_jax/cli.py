@@ -32,7 +32,10 @@ def _export_denoiser(args) -> None:
     if latest is None:
         raise SystemExit(f"export-denoiser: no training checkpoint under {args.run_dir}")
     step = int(checkpoint.restore(latest)[1]["step"])
-    path = export_trained_diffusion(load_trained_diffusion(args.run_dir), args.out, step=step)
+    model = load_trained_diffusion(args.run_dir)
+    if args.complete and step < model.config.steps:
+        raise SystemExit(f"export-denoiser --complete: {latest} is at step {step} of {model.config.steps}")
+    path = export_trained_diffusion(model, args.out, step=step)
     print(f"exported the EMA model of {latest} (step {step}) to {path}")
 
 
@@ -196,6 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                     "loads like its run directory, cannot resume training)")
     export.add_argument("run_dir", help="training run directory (its latest checkpoint is exported)")
     export.add_argument("out", help="directory to create; the model goes to OUT/model/")
+    export.add_argument("--complete", action="store_true", help="refuse a run whose training has not finished")
     export.set_defaults(func=_export_denoiser)
 
     suite = sub.add_parser("suite", help="build a benchmark suite (policy ladder, behavior policy, oracle)")

@@ -269,3 +269,22 @@ def test_exported_model_loads_like_the_run_dir(run, tmp_path):
         export_trained_diffusion(loaded, tmp_path / "slim")
     with pytest.raises(FileNotFoundError, match="no exported model"):
         load_trained_diffusion(tmp_path / "empty")
+
+
+def test_export_denoiser_complete_refuses_an_unfinished_run(run, tmp_path, monkeypatch):
+    """--complete exports a run whose latest checkpoint is at the config's last step and refuses one short of it
+    (here the checkpoint's step read back as 2999 of 3000), writing nothing."""
+    run_dir, _ = run
+    from stitch_jax.cli import main
+    main(["export-denoiser", "--complete", str(run_dir), str(tmp_path / "done")])
+    assert checkpoint.restore(tmp_path / "done" / "model")[1]["step"] == CONFIG.steps
+    restore = checkpoint.restore
+
+    def short_restore(*args, **kwargs):
+        state, meta = restore(*args, **kwargs)
+        return state, {**meta, "step": CONFIG.steps - 1}
+
+    monkeypatch.setattr(checkpoint, "restore", short_restore)
+    with pytest.raises(SystemExit, match=f"at step {CONFIG.steps - 1} of {CONFIG.steps}"):
+        main(["export-denoiser", "--complete", str(run_dir), str(tmp_path / "short")])
+    assert not (tmp_path / "short").exists()
