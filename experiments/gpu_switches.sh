@@ -25,7 +25,7 @@ settings=(
   "guide_x0|fit.stitch.guidance.guide_x0=true"
   "no_negative_guidance|fit.stitch.guidance.use_neg_grad=false"
   "action_scale_0.25|fit.stitch.guidance.action_scale=0.25"
-  "reconstruction_0.3|fit.stitch.guidance.reconstruction_scale=0.3"
+  "reconstruction_0.3|fit.stitch.guidance.reconstruction_scale=0.3|fit.stitch.sampler={}"
   "unguided+reference_sampler|fit.stitch.guidance.k_guide=0|fit.stitch.sampler={}"
 )
 args=(); for s in "${settings[@]}"; do args+=(--setting "$s"); done
