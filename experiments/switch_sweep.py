@@ -10,7 +10,8 @@ results.md is printed and appended to OUT/sweep.md:
         --set 'fit.stitch.diffusion_overrides={}' --out runs/switches_cpu/hopper \\
         --setting default --setting 'score_in_clip|fit.stitch.guidance.score_in_clip=true'
 
-`--setting 'NAME|KEY=VALUE|KEY=VALUE ...'` (repeatable, run in order; NAME alone = the common settings). The
+`--setting 'NAME|KEY=VALUE|KEY=VALUE ...'` (repeatable, run in order; NAME alone = the common settings; a setting
+that raises gets a FAILED row and the sweep goes on). The
 common arguments are those of `python -m stitch_jax evaluate`. With `--share-denoiser`, STITCH-OPE's denoiser is
 trained once, by the first setting, into OUT/<first>/stitch/denoiser, and every later setting with the same seed and
 the same denoiser settings (`fit.stitch.diffusion`, `fit.stitch.diffusion_overrides`) loads it from there; a setting
@@ -88,9 +89,13 @@ def main(argv=None):
         if args.share_denoiser and name != first:
             config = shared_denoiser(config, configs[first], out / first)
         print(f"== {name}", flush=True)
-        runner.run_evaluation(config, out / name, suite=suite, data=data, resume=True,
-                              strict=args.estimators is not None, progress=not args.no_progress)
-        rows = first_table_rows((out / name / "results.md").read_text())
+        try:
+            runner.run_evaluation(config, out / name, suite=suite, data=data, resume=True,
+                                  strict=args.estimators is not None, progress=not args.no_progress)
+        except Exception as err:  # one setting's failure (e.g. a refused combination) does not stop the others
+            rows = [f"| FAILED: {type(err).__name__}: {str(err).splitlines()[0]} |"]
+        else:
+            rows = first_table_rows((out / name / "results.md").read_text())
         with open(out / "sweep.md", "a") as f:
             for row in rows:
                 print(f"| {name} {row[2:]}", file=f)

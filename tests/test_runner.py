@@ -546,6 +546,27 @@ def test_switch_sweep_share_denoiser_points_later_settings_at_the_first_ones(tmp
     assert seen["scale"]["diffusion"] == config_file
 
 
+def test_switch_sweep_records_a_failing_setting_and_goes_on(tmp_path, monkeypatch):
+    """A setting whose run raises gets a FAILED row naming the error in sweep.md; the next setting still runs."""
+    sweep = _load_switch_sweep()
+    ran = []
+
+    def fake_run(config, run_dir, **kwargs):
+        ran.append(pathlib.Path(run_dir).name)
+        if config["seed"] == 2:
+            raise ValueError("refused combination\nsecond line")
+        pathlib.Path(run_dir).mkdir(parents=True, exist_ok=True)
+        (pathlib.Path(run_dir) / "results.md").write_text("| a | b |\n|---|---|\n| stitch | 1 |\n")
+
+    monkeypatch.setattr(sweep.runner, "run_evaluation", fake_run)
+    monkeypatch.setattr(type(SUITE), "dataset", lambda self, n=None, key=None: None)
+    sweep.main(["--task", "pendulum", "--estimators", "stitch", "--no-progress", "--out", str(tmp_path),
+                "--setting", "bad|seed=2", "--setting", "good|seed=3"])
+    assert ran == ["bad", "good"]
+    rows = (tmp_path / "sweep.md").read_text().splitlines()
+    assert rows == ["| bad FAILED: ValueError: refused combination |", "| good stitch | 1 |"]
+
+
 def test_dataset_seed_draws_another_dataset_of_the_same_behavior(tmp_path):
     """dataset_seed None is the suite's own dataset; 0 and 1 give two other datasets (different observations);
     a bad value is refused and a run cannot be resumed with another dataset_seed."""
