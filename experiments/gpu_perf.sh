@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One GPU-machine call for issue 13's first step: StitchOPE.estimate at hopper shapes (experiments/bench_estimate.py,
 # 1 trial, median of 3 warm runs, compile apart) under several XLA_FLAGS, each in its own process, then a profiler
-# trace of the baseline at T_gen 64 (8 chunks: a trace small enough to come back). Run from the repo root with .gpu-wheels carried:
+# trace of the baseline at T_gen 64 (8 chunks: a trace small enough to come back). Run from the repo root with
+# .gpu-wheels carried:
 #   bash experiments/gpu_perf.sh OUT [SECONDS_PER_VARIANT]
 # Returns OUT/perf_<i>.json per variant (its XLA_FLAGS are in meta.xla_flags), OUT/perf.log and OUT/profile.tgz.
 set -u
