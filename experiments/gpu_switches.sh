@@ -7,8 +7,8 @@
 #   bash experiments/gpu_switches.sh OUT SECONDS task [seed [dataset_seed]]
 # Returns OUT/switches_<task>.tgz (runs/switches/<task>_s<seed>_d<dataset_seed>/*/results.{json,md} and sweep.md;
 # unpack at the repo root), OUT/log_<task>.txt and OUT/denoiser_<task>_s<seed>_d<dataset_seed>.tgz (the trained
-# denoiser's EMA model once fully trained, `stitch_jax export-denoiser --complete`; unpacked at the repo root it lands in .gpu-state/, and a later
-# call that carries .gpu-state loads it instead of training).
+# denoiser's EMA model once fully trained, `stitch_jax export-denoiser --complete`; unpacked at the repo root it
+# lands in .gpu-state/, and a later call that carries .gpu-state loads it instead of training).
 set -u
 out=${1:?usage: gpu_switches.sh OUT SECONDS task [seed [dataset_seed]]}; budget=${2:?}; task=${3:?}
 seed=${4:-1}; dseed=${5:-1}
@@ -35,6 +35,7 @@ echo "switch_sweep rc=$?"
 grep -E "^(==|\| )" "$out/log_$task.txt"
 tar czf "$out/switches_$task.tgz" $(ls "$root"/*/results.* "$root"/sweep.md 2>/dev/null)
 den="$root/default/stitch/denoiser"
-if [ ! -d "$exported/model" ] && python3 -m stitch_jax export-denoiser --complete "$den" "$exported" >/dev/null 2>&1; then
+if [ ! -d "$exported/model" ] \
+    && python3 -m stitch_jax export-denoiser --complete "$den" "$exported" >/dev/null 2>&1; then
   tar czf "$out/denoiser_$tag.tgz" "$exported"
 fi

@@ -11,11 +11,11 @@ results.md is printed and appended to OUT/sweep.md:
         --setting default --setting 'score_in_clip|fit.stitch.guidance.score_in_clip=true'
 
 `--setting 'NAME|KEY=VALUE|KEY=VALUE ...'` (repeatable, run in order; NAME alone = the common settings; a setting
-that raises gets a FAILED row and the sweep goes on). The
-common arguments are those of `python -m stitch_jax evaluate`. With `--share-denoiser`, STITCH-OPE's denoiser is
-trained once, by the first setting, into OUT/<first>/stitch/denoiser, and every later setting with the same seed and
-the same denoiser settings (`fit.stitch.diffusion`, `fit.stitch.diffusion_overrides`) loads it from there; a setting
-that changes either trains its own.
+that raises gets a FAILED row and the sweep goes on). The common arguments are those of `python -m stitch_jax
+evaluate`. With `--share-denoiser`, STITCH-OPE's denoiser is trained once, by the first setting, into
+OUT/<first>/stitch/denoiser, and every later setting with the same seed and the same denoiser settings
+(`fit.stitch.diffusion`, `fit.stitch.diffusion_overrides`) loads it from there; a setting that changes either trains
+its own.
 """
 
 import argparse

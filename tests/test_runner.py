@@ -519,6 +519,12 @@ def test_switch_sweep_runs_each_setting_on_one_dataset(tmp_path, monkeypatch):
         sweep.main(["--task", "pendulum", "--out", str(tmp_path), "--setting", "a", "--setting", "a|seed=1"])
 
 
+def _write_one_row(run_dir):
+    """A results.md with the single table row `| stitch | 1 |` in `run_dir` (what a recording runner leaves)."""
+    pathlib.Path(run_dir).mkdir(parents=True, exist_ok=True)
+    (pathlib.Path(run_dir) / "results.md").write_text("| a | b |\n|---|---|\n| stitch | 1 |\n")
+
+
 def test_switch_sweep_share_denoiser_points_later_settings_at_the_first_ones(tmp_path, monkeypatch):
     """--share-denoiser: a later setting with the first's seed and denoiser settings loads the first's trained
     denoiser dir (no overrides); one with another seed or other diffusion_overrides keeps its own training; without
@@ -528,8 +534,7 @@ def test_switch_sweep_share_denoiser_points_later_settings_at_the_first_ones(tmp
 
     def fake_run(config, run_dir, **kwargs):
         seen[pathlib.Path(run_dir).name] = config["fit"]["stitch"]
-        pathlib.Path(run_dir).mkdir(parents=True, exist_ok=True)
-        (pathlib.Path(run_dir) / "results.md").write_text("| a | b |\n|---|---|\n| stitch | 1 |\n")
+        _write_one_row(run_dir)
 
     monkeypatch.setattr(sweep.runner, "run_evaluation", fake_run)
     monkeypatch.setattr(type(SUITE), "dataset", lambda self, n=None, key=None: None)
@@ -555,8 +560,7 @@ def test_switch_sweep_records_a_failing_setting_and_goes_on(tmp_path, monkeypatc
         ran.append(pathlib.Path(run_dir).name)
         if config["seed"] == 2:
             raise ValueError("refused combination\nsecond line")
-        pathlib.Path(run_dir).mkdir(parents=True, exist_ok=True)
-        (pathlib.Path(run_dir) / "results.md").write_text("| a | b |\n|---|---|\n| stitch | 1 |\n")
+        _write_one_row(run_dir)
 
     monkeypatch.setattr(sweep.runner, "run_evaluation", fake_run)
     monkeypatch.setattr(type(SUITE), "dataset", lambda self, n=None, key=None: None)
