@@ -21,8 +21,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
-test: install  ## run the CPU test suite (2 workers, one test file each at a time: module fixtures are built once)
-	JAX_PLATFORMS=cpu $(PY) -m pytest -q -n 2 --dist loadfile
+test: install  ## run the CPU test suite
+	JAX_PLATFORMS=cpu $(PY) -m pytest -q -n 2
 
 demo: install  ## STITCH-OPE and every baseline on the CPU pendulum suite: prints the table, figures in runs/demo
 	JAX_PLATFORMS=cpu $(PY) -m stitch_jax demo
