@@ -180,6 +180,8 @@ def test_resume_mismatches_raise(run, data):
     run_dir, _ = run
     with pytest.raises(ValueError, match="learning_rate"):
         train_diffusion(CONFIG.replace(learning_rate=1e-3), data, KEY, run_dir=run_dir, resume=True)
+    with pytest.raises(ValueError, match="terminal_padding"):
+        train_diffusion(CONFIG.replace(terminal_padding=True), data, KEY, run_dir=run_dir, resume=True)
     with pytest.raises(ValueError, match="different key"):
         train_diffusion(CONFIG, data, jax.random.PRNGKey(7), run_dir=run_dir, resume=True)
     with pytest.raises(ValueError, match="different data"):
@@ -200,6 +202,7 @@ def test_resume_mismatches_raise(run, data):
     (dict(batch_size=0), "batch_size"),
     (dict(learning_rate=-1.0), "learning_rate"),
     (dict(predict_epsilon=1), "predict_epsilon"),
+    (dict(terminal_padding="yes"), "terminal_padding"),
     (dict(steps=1.5), "steps"),
     (dict(dim=12), "divisible by 8"),
     (dict(conv="fft"), "conv"),

@@ -25,7 +25,10 @@ class DiffusionConfig(DictConfig):
     mean 1); dim, dim_mults, kernel_size, attention: U-Net shape; learning_rate and lr_schedule:
     "constant", "cosine" (to 0 at `steps`) or "half_cosine" (to lr/2 at `steps`: the reference's
     CosineAnnealingLR with T_max = 2 x training length), after `warmup_steps` of linear warm-up;
-    batch_size, steps, ema_decay (0 = no EMA), seed; window_stride: stride between training windows.
+    batch_size, steps, ema_decay (0 = no EMA), seed; window_stride: stride between training windows;
+    terminal_padding: episodes that end in a terminal get T − 1 absorbing rows (the terminal state, zero actions)
+    so that windows run into the fall and the model learns to generate terminal states (False: the windows lie
+    inside the logged rows, today's behaviour; `stitch_jax.data.windows.pad_terminal_episodes`).
     Execution only: block_steps (steps per jitted scan between progress updates), checkpoint_every (steps; 0 =
     only at the end), scan_unroll (lax.scan unroll), conv ("einsum" or "lax" convolutions).
     """
@@ -46,6 +49,7 @@ class DiffusionConfig(DictConfig):
     ema_decay: float = 0.995
     seed: int = 0
     window_stride: int = 1
+    terminal_padding: bool = False
     block_steps: int = 1000
     checkpoint_every: int = 10_000
     scan_unroll: int = 1
@@ -59,7 +63,7 @@ class DiffusionConfig(DictConfig):
             check_int(getattr(self, name), f"DiffusionConfig.{name}", minimum=1)
         for name in ("warmup_steps", "steps", "seed", "checkpoint_every"):
             check_int(getattr(self, name), f"DiffusionConfig.{name}", minimum=0)
-        for name in ("predict_epsilon", "attention"):
+        for name in ("predict_epsilon", "attention", "terminal_padding"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"DiffusionConfig.{name} must be a bool, got {getattr(self, name)!r}")
         for name in ("loss_discount", "learning_rate"):

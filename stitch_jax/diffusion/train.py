@@ -33,7 +33,7 @@ from jax import lax
 from stitch_jax import checkpoint
 from stitch_jax.data.transitions import Transitions
 from stitch_jax.data.normalize import Normalizer
-from stitch_jax.data.windows import gather_windows, window_starts
+from stitch_jax.data.windows import gather_windows, training_windows
 from stitch_jax.diffusion.config import EXECUTION_FIELDS, DiffusionConfig
 from stitch_jax.diffusion.losses import loss
 from stitch_jax.diffusion.schedule import Schedule, cosine_schedule
@@ -249,7 +249,7 @@ def train_diffusion(config: DiffusionConfig, transitions: Transitions, key, *, r
     check_divisible(config.batch_size, mesh, "DiffusionConfig.batch_size")
     obs_dim, act_dim = transitions.obs_dim, transitions.act_dim
     normalizer = Normalizer.for_transitions(transitions)
-    starts = window_starts(transitions, config.horizon, config.window_stride)
+    rows, starts = training_windows(transitions, config.horizon, config.window_stride, config.terminal_padding)
     latest = latest_checkpoint(run_dir) if run_dir is not None else None
     if latest is not None:
         if not resume:
@@ -262,7 +262,7 @@ def train_diffusion(config: DiffusionConfig, transitions: Transitions, key, *, r
 
     state = replicate(state, mesh)
     step = int(state.step)
-    device_data = replicate((transitions, jnp.asarray(starts), normalizer), mesh)
+    device_data = replicate((rows, jnp.asarray(starts), normalizer), mesh)
     with Progress(progress, total=config.steps, initial=step, unit="step", desc="train diffusion",
                   formats={"loss": "{:.4f}"}, dynamic_ncols=True) as bar:
         while step < stop:
