@@ -6,7 +6,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from stitch_jax.data import Normalizer, Transitions, gather_windows, pad_terminal_episodes, training_windows, window_starts
+from stitch_jax.data import (Normalizer, Transitions, gather_windows, pad_terminal_episodes, training_windows,
+                             window_starts)
 
 
 def make(lengths, flags, S=2, A=1):
