@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: install  ## run the CPU test suite
-	JAX_PLATFORMS=cpu $(PY) -m pytest -q -n 2
+	JAX_PLATFORMS=cpu $(PY) -m pytest -q -n 2 --dist loadgroup
 
 demo: install  ## STITCH-OPE and every baseline on the CPU pendulum suite: prints the table, figures in runs/demo
 	JAX_PLATFORMS=cpu $(PY) -m stitch_jax demo

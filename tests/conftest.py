@@ -5,6 +5,18 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax.numpy as jnp  # noqa: E402  (after the platform choice)
+import pytest  # noqa: E402
+
+
+@pytest.hookimpl(tryfirst=True)  # before xdist reads the groups
+def pytest_collection_modifyitems(config, items):
+    """Tests that use a module-scoped fixture join their module's `xdist_group`, so that under `make test`'s
+    `--dist loadgroup` such a fixture (a trained model, an MJX rollout) is built on one worker, not on both."""
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        defs = {} if info is None else info.name2fixturedefs
+        if any(d[-1].scope == "module" for d in defs.values()):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
 
 
 def unit_gaussian_score(mean):
