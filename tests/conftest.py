@@ -3,6 +3,11 @@
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# ≈ 3/4 of the suite's time is XLA compiling small programs. XLA's CPU backend at optimization level 2 instead of
+# its default compiles them 20-30 % faster and runs them about as fast (BENCHMARKS.md, "Eighth and ninth
+# sessions"). Set for the tests and their subprocesses only; an XLA_FLAGS that already names a level wins.
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=2".strip()
 
 import jax.numpy as jnp  # noqa: E402  (after the platform choice)
 import pytest  # noqa: E402
