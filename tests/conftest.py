@@ -18,16 +18,17 @@ def pytest_collection_modifyitems(config, items):
     """Tests that use a module-scoped fixture join their module's `xdist_group` and run first, so that under
     `make test`'s `--dist loadgroup` such a fixture (a trained model, an MJX rollout) is built on one worker, not on
     both, and the long groups do not start last."""
-    grouped = []
+    grouped, single = [], []
     for item in items:
         info = getattr(item, "_fixtureinfo", None)
         defs = {} if info is None else info.name2fixturedefs
         if any(d[-1].scope == "module" for d in defs.values()):
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))
             grouped.append(item)
+        else:
+            single.append(item)
     # the groups are the long units of work: sent first, the single tests then fill both workers up to the end
-    chosen = set(map(id, grouped))
-    items[:] = grouped + [item for item in items if id(item) not in chosen]
+    items[:] = grouped + single
 
 
 def unit_gaussian_score(mean):
