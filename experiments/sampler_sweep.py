@@ -10,7 +10,9 @@ process CPU seconds too: a steadier measure than wall time on a shared CPU); the
         --samplers ddpm,ddim:16,ddim:8,ddim:4 --out runs/sampler_sweep/pendulum
     python3 experiments/sampler_sweep.py --task hopper --samplers ddpm,ddim:64,ddim:32,ddim:16 --out $OUT/sweep
 
-`--samplers`: comma-separated `ddpm`, `ddim:K` or `ddim:K:eta`. The same `--task/--config/--trials/--set`
+`--samplers`: comma-separated `ddpm`, `ddim:K` or `ddim:K:eta`: each sets the sampler's method, steps and eta; its
+other fields (e.g. `clip_denoised`) are the config's `fit.stitch.sampler`. The estimator (denoiser, reward model,
+x̂₀ bounds) is fitted once and shared by every sampler. The same `--task/--config/--trials/--set`
 arguments as `evaluate` (`--set fit.stitch.diffusion=<trained run dir>` skips training). Writes
 <out>/sampler_sweep.json after every sampler and prints a markdown table.
 """
@@ -31,13 +33,13 @@ from stitch_jax.estimators.stitch import StitchOPE
 from stitch_jax.suites.load import load_suite
 
 
-def parse_sampler(text: str) -> SamplerConfig:
-    """`ddpm`, `ddim:K` or `ddim:K:eta` -> SamplerConfig."""
+def parse_sampler(text: str) -> dict:
+    """`ddpm`, `ddim:K` or `ddim:K:eta` -> the SamplerConfig fields it sets (method, steps, eta)."""
     parts = text.strip().split(":")
     if parts[0] == "ddpm" and len(parts) == 1:
-        return SamplerConfig()
+        return dict(method="ddpm", steps=None, eta=0.0)
     if parts[0] == "ddim" and len(parts) in (2, 3):
-        return SamplerConfig(method="ddim", steps=int(parts[1]), eta=float(parts[2]) if len(parts) == 3 else 0.0)
+        return dict(method="ddim", steps=int(parts[1]), eta=float(parts[2]) if len(parts) == 3 else 0.0)
     raise argparse.ArgumentTypeError(f"--samplers entries are ddpm, ddim:K or ddim:K:eta, got {text!r}")
 
 
@@ -68,17 +70,17 @@ def main(argv=None):
     suite = load_suite(config["task"], config["suite_root"])
     data = runner.config_dataset(suite, config)
     seed, trials, settings = config["seed"], config["trials"], dict(config["fit"].get("stitch", {}))
-    if "sampler" in settings:
-        raise SystemExit("--samplers sets the sampler; drop fit.stitch.sampler from the config")
     kwargs, info = runner.fit_keywords("stitch", settings, data, seed, out / "stitch", not args.no_progress)
     kwargs = {"T_gen": suite.oracle["horizon"], "gamma": suite.oracle["gamma"], **kwargs}
     meta = dict(device=runner.device(), versions=runner.versions(), argv=sys.argv[1:], config=config,
                 denoiser=info.get("denoiser"), date=time.strftime("%Y-%m-%d"))
+    fitted = StitchOPE.fit(data, suite.policy, runner.estimator_key(seed, "stitch", "fit"), task=suite.task,
+                           behavior=(suite.policy, suite.behavior_params), progress=False, **kwargs)
     rows = []
-    for label, sampler in samplers:
-        est = StitchOPE.fit(data, suite.policy, runner.estimator_key(seed, "stitch", "fit"), task=suite.task,
-                            behavior=(suite.policy, suite.behavior_params), progress=False, sampler=sampler,
-                            **kwargs)
+    for label, fields in samplers:
+        sampler = fitted.sampler.replace(**fields)
+        sampler.n_steps(fitted.diffusion.config.n_diffusion_steps)
+        est = fitted.replace(sampler=sampler)
         key = runner.estimator_key(seed, "stitch", "estimate")
         result = evaluate(est, suite, key, trials, top_k=config["top_k"])
         runs, cpu = [], []
