@@ -4,7 +4,8 @@
 # 3 warm runs, compile apart; (2) the same with DDIM at 32 steps; (3) diffusion training steps/s at batch 128 and
 # 1024; (4) the DDIM trade-off on the hopper suite (experiments/sampler_sweep.py: metrics and seconds per sampler,
 # 5 trials), only when the trained hopper denoiser is there (runs/benchmark/hopper/eval/stitch/denoiser, from
-# experiments/gpu_benchmark.sh: carry runs/benchmark/hopper). Run from the repo root with .gpu-wheels carried:
+# experiments/gpu_benchmark.sh: carry runs/benchmark/hopper; that run's STITCH-OPE row is the DDPM reference).
+# Run from the repo root with .gpu-wheels carried:
 #   bash experiments/gpu_issue13.sh OUT
 # Returns OUT/issue13.tgz (every JSON and the log), OUT/issue13.log and OUT/device.txt.
 set -u
@@ -24,10 +25,11 @@ step ddim32 70 python3 experiments/bench_estimate.py --trials 1,5 --repeats 3 --
   --eta 0 --out "$work/estimate_ddim32.json"
 step train 110 python3 experiments/bench_train.py --batch 128 1024 --conv einsum --block 500 --repeats 3 \
   --out "$work/train.json"
-den=runs/benchmark/hopper/eval/stitch/denoiser
-if [ -d "$den" ]; then
+run=runs/benchmark/hopper/eval; den=$run/stitch/denoiser
+if [ -d "$den" ]; then  # --out the benchmark's run: the runner's denoiser directory, loaded (exported) or resumed
   step sweep 200 python3 experiments/sampler_sweep.py --task hopper --trials 5 --no-progress --repeats 2 \
-    --samplers ddim:64,ddim:32,ddim:16,ddim:8 --set "fit.stitch.diffusion=$den" --out "$work/sweep"
+    --samplers ddim:64,ddim:32,ddim:16,ddim:8 --out "$run"
+  cp "$run/sampler_sweep.json" "$work/" 2>/dev/null
 else
   echo "sweep skipped: no trained hopper denoiser at $den" | tee -a "$log"
 fi
