@@ -12,7 +12,9 @@ termination predicate, a 5-member reward-model ensemble. 1 trial and 5 trials, e
 
 Variants: `--unroll 1,4` (unroll of the denoising scan), `--matmul-precision` (jax_default_matmul_precision),
 `--score-mode reference` (the official code's unit-Gaussian scores: no backward pass), `--sampler ddim
---sampler-steps 32 --eta 0` (the fewer-step DDIM sampler: 32 denoiser calls per chunk instead of D). Results are
+--sampler-steps 32 --eta 0` (the fewer-step DDIM sampler: 32 denoiser calls per chunk instead of D),
+`--matmul-dtype bfloat16` (the denoiser's matmuls on bfloat16 operands with float32 accumulation,
+`SamplerConfig.matmul_dtype`). Results are
 written to --out after every measurement, so a run cut short keeps what it finished.
 
 `--profile DIR` writes a jax profiler trace of one more warm `estimate` per setting, after its timed runs (so
@@ -36,6 +38,7 @@ from stitch_jax.data.normalize import Normalizer
 from stitch_jax.diffusion.config import DiffusionConfig
 from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.sampler import METHODS, SamplerConfig
+from stitch_jax.diffusion.unet import COMPUTE_DTYPES
 from stitch_jax.diffusion.schedule import cosine_schedule
 from stitch_jax.diffusion.stitching import num_chunks
 from stitch_jax.diffusion.train import TrainedDiffusion, make_model
@@ -62,6 +65,8 @@ def parse_args(argv=None):
     p.add_argument("--sampler", default="ddpm", choices=METHODS, help="reverse process (default: DDPM, all D steps)")
     p.add_argument("--sampler-steps", type=int, default=None, help="DDIM steps K (default: all D)")
     p.add_argument("--eta", type=float, default=0.0, help="DDIM noise scale in [0, 1]")
+    p.add_argument("--matmul-dtype", default="float32", choices=COMPUTE_DTYPES,
+                   help="operand type of the denoiser's matmuls while sampling (SamplerConfig.matmul_dtype)")
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="write a jax profiler trace of one extra warm estimate per setting under DIR")
     return p.parse_args(argv)
@@ -98,7 +103,8 @@ def build(args, unroll):
     est = StitchOPE(diffusion, reward, policy, behavior=(policy, policy.init(k_beh)), guidance=GuidanceConfig.d4rl(),
                     T_gen=T_gen, n_samples=n_samples, gamma=0.99, score_mode=args.score_mode,
                     init_states=obs[:100], is_terminal=hopper_is_terminal, unroll=unroll,
-                    sampler=SamplerConfig(method=args.sampler, steps=args.sampler_steps, eta=args.eta))
+                    sampler=SamplerConfig(method=args.sampler, steps=args.sampler_steps, eta=args.eta,
+                                                  matmul_dtype=args.matmul_dtype))
     return est, policy.init_stack(k_tgt, n_policies), config
 
 
@@ -120,7 +126,7 @@ def main(argv=None):
     meta = dict(device=device.device_kind, platform=device.platform, jax=jax.__version__,
                 xla_flags=os.environ.get("XLA_FLAGS", ""), argv=sys.argv[1:], date=time.strftime("%Y-%m-%d"),
                 score_mode=args.score_mode, matmul_precision=args.matmul_precision, sampler=args.sampler,
-                sampler_steps=args.sampler_steps, eta=args.eta)
+                sampler_steps=args.sampler_steps, eta=args.eta, matmul_dtype=args.matmul_dtype)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     rows = []
     for unroll in (int(u) for u in args.unroll.split(",")):
@@ -153,7 +159,7 @@ def main(argv=None):
             print(f"unroll {unroll}, {trials} trial(s): compile {compile_s:.1f} s, median {rows[-1]['median_s']:.2f} s",
                   flush=True)
     print(f"\n{meta['device']} ({meta['platform']}), jax {meta['jax']}, score mode {args.score_mode}, sampler "
-          f"{args.sampler} ({rows[-1]['sampler_steps']} steps)\n")
+          f"{args.sampler} ({rows[-1]['sampler_steps']} steps), matmuls {args.matmul_dtype}\n")
     print(markdown(rows))
 
 

@@ -27,15 +27,17 @@ from stitch_jax.diffusion.losses import posterior_mean, predict_x0
 
 
 def reconstruction_step(diffusion, x, t, cond_states, target_score: Score, behavior_score: Score | None,
-                        guidance: GuidanceConfig):
+                        guidance: GuidanceConfig, *, model=None):
     """One denoising step's posterior mean, std and push: x [n, T, S+A] normalised, t the (traced) step index,
-    cond_states [n, S] raw -> (μ [n, T, S+A] as `denoise_mean`'s, σ [] its std, push [n, T, S+A] normalised)."""
+    cond_states [n, S] raw -> (μ [n, T, S+A] as `denoise_mean`'s, σ [] its std, push [n, T, S+A] normalised).
+    `model` (default `diffusion.model`) is the denoiser module applied to `diffusion.params`."""
+    model = diffusion.model if model is None else model
     S = diffusion.obs_dim
     normalizer, schedule = diffusion.normalizer, diffusion.schedule
     steps = jnp.full((x.shape[0],), t, jnp.int32)
 
     def clean_estimate(x_t):
-        out = diffusion.model.apply(diffusion.params, x_t, steps)
+        out = model.apply(diffusion.params, x_t, steps)
         return predict_x0(schedule, x_t, steps, out, diffusion.config.predict_epsilon)
 
     x0, pullback = jax.vjp(clean_estimate, x)

@@ -37,6 +37,7 @@ from stitch_jax.diffusion.ddim import ddim_steps, ddim_timesteps, ddim_update
 from stitch_jax.diffusion.guidance import GuidanceConfig, Score, guide_actions, span_weights
 from stitch_jax.diffusion.losses import denoise_mean
 from stitch_jax.diffusion.reconstruction import reconstruction_step
+from stitch_jax.diffusion.unet import COMPUTE_DTYPES
 from stitch_jax.dict_config import DictConfig
 
 METHODS = ("ddpm", "ddim")
@@ -51,6 +52,8 @@ class SamplerConfig(DictConfig):
     DDIM steps (1 ≤ K ≤ D), None = all D; "ddpm" takes None only. eta: DDIM noise scale in [0, 1] (0:
     deterministic; 1 with K = D: DDPM); "ddpm" takes 0 only. clip_denoised (static): clip x̂₀ to `x0_bounds`
     (traced, raw units `[2, S+A]`: row 0 the lower, row 1 the upper bound per column; see the module doc).
+    matmul_dtype (static): the operand type of the denoiser's matmuls while sampling ("float32", the default, or
+    "bfloat16": bfloat16 operands, float32 accumulation; issue #13). The parameters stay float32.
     """
 
     method: str = struct.field(pytree_node=False, default="ddpm")
@@ -58,6 +61,7 @@ class SamplerConfig(DictConfig):
     eta: float = 0.0
     clip_denoised: bool = struct.field(pytree_node=False, default=False)
     x0_bounds: jnp.ndarray | None = None
+    matmul_dtype: str = struct.field(pytree_node=False, default="float32")
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -76,6 +80,8 @@ class SamplerConfig(DictConfig):
             if self.method == "ddpm" and self.eta != 0.0:
                 raise ValueError(f"SamplerConfig.eta is a DDIM setting; method 'ddpm' takes eta=0, got {self.eta!r}")
 
+        if self.matmul_dtype not in COMPUTE_DTYPES:
+            raise ValueError(f"SamplerConfig.matmul_dtype must be one of {COMPUTE_DTYPES}, got {self.matmul_dtype!r}")
         if not isinstance(self.clip_denoised, bool):
             raise TypeError(f"SamplerConfig.clip_denoised must be a bool, got {self.clip_denoised!r}")
         if self.x0_bounds is not None and isinstance(self.x0_bounds, (np.ndarray, list, tuple)):  # not when traced
@@ -182,6 +188,8 @@ def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score |
         x0_clip = normalizer.normalize(jnp.asarray(sampler.x0_bounds, jnp.float32))
     cond = normalizer.take(0, S).normalize(cond_states)
     model, params, schedule = diffusion.model, diffusion.params, diffusion.schedule
+    if sampler.matmul_dtype != "float32":
+        model = model.clone(compute_dtype=sampler.matmul_dtype)
     predict_epsilon = diffusion.config.predict_epsilon
 
     def condition(x):
@@ -197,7 +205,8 @@ def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score |
     def ddpm_step(x, inputs):
         t, noise = inputs
         if reconstruct:
-            mu, sigma, push = reconstruction_step(diffusion, x, t, cond_states, target_score, behavior_score, guidance)
+            mu, sigma, push = reconstruction_step(diffusion, x, t, cond_states, target_score, behavior_score, guidance,
+                                                  model=model)
             x = guide(mu, t, None) + push + jnp.where(t > 0, sigma, 0.0) * noise
         elif guide_x0:
             mu, sigma = denoise_mean(model, params, schedule, x, jnp.full((n,), t, jnp.int32), predict_epsilon,

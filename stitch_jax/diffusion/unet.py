@@ -27,6 +27,7 @@ from jax import lax
 from stitch_jax.checks import positive_int
 
 CONV_IMPLS = ("einsum", "lax")
+COMPUTE_DTYPES = ("float32", "bfloat16")
 GROUPS = 8
 
 
@@ -92,6 +93,14 @@ def sinusoidal_embedding(t, dim):
     return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
 
 
+def matmul(x, w, compute_dtype: str = "float32"):
+    """`x [..., Ci] @ w [Ci, Co]`. "float32": the plain product (XLA's default precision). "bfloat16": both
+    operands rounded to bfloat16, products accumulated and returned in float32 (mixed precision)."""
+    if compute_dtype == "float32":
+        return x @ w
+    return jnp.matmul(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
+
+
 def _shifted_taps(x, kernel_size, stride):
     """Stack the inputs each output position sees: `x [B,L,Ci]` -> (`taps [B,L_out,k',Ci]`, lo, hi).
 
@@ -116,13 +125,15 @@ def _shifted_taps(x, kernel_size, stride):
 class Conv1d(nn.Module):
     """Conv1d with "same" padding k//2 and optional stride 2 (output length ceil(L/stride)).
 
-    `[B,L,Ci]` -> `[B,L_out,features]`; kernel `[k, Ci, features]`, PyTorch-style uniform init.
+    `[B,L,Ci]` -> `[B,L_out,features]`; kernel `[k, Ci, features]`, PyTorch-style uniform init. `compute_dtype`:
+    see `matmul` (the "lax" convolution is always float32).
     """
     features: int
     kernel_size: int
     stride: int = 1
     use_bias: bool = True
     conv: str = "einsum"
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x):
@@ -134,11 +145,12 @@ class Conv1d(nn.Module):
             y = lax.conv_general_dilated(x, kernel, (self.stride,), [(pad, pad)],
                                          dimension_numbers=("NWC", "WIO", "NWC"))
         elif self.kernel_size == 1 and self.stride == 1:
-            y = x @ kernel[0]
+            y = matmul(x, kernel[0], self.compute_dtype)
         else:
             taps, lo, hi = _shifted_taps(x, self.kernel_size, self.stride)
             b, l_out, k, _ = taps.shape
-            y = taps.reshape(b, l_out, k * cin) @ kernel[lo:hi].reshape(k * cin, self.features)
+            y = matmul(taps.reshape(b, l_out, k * cin), kernel[lo:hi].reshape(k * cin, self.features),
+                       self.compute_dtype)
         if self.use_bias:
             y = y + self.param("bias", _uniform(bound), (self.features,))
         return y
@@ -152,6 +164,7 @@ class Upsample1d(nn.Module):
     """
     features: int
     conv: str = "einsum"
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x):
@@ -165,8 +178,8 @@ class Upsample1d(nn.Module):
             return y + bias
         xp = jnp.pad(x, ((0, 0), (1, 1), (0, 0)))
         prev, nxt = xp[:, :length], xp[:, 2:]
-        even = jnp.concatenate([x, prev], -1) @ jnp.concatenate([kernel[1], kernel[3]], 0)
-        odd = jnp.concatenate([nxt, x], -1) @ jnp.concatenate([kernel[0], kernel[2]], 0)
+        even = matmul(jnp.concatenate([x, prev], -1), jnp.concatenate([kernel[1], kernel[3]], 0), self.compute_dtype)
+        odd = matmul(jnp.concatenate([nxt, x], -1), jnp.concatenate([kernel[0], kernel[2]], 0), self.compute_dtype)
         y = jnp.stack([even, odd], axis=2).reshape(b, 2 * length, self.features)
         return y + bias
 
@@ -195,11 +208,12 @@ class Dense(nn.Module):
     """Linear layer with PyTorch-style uniform init: `[..., Ci]` -> `[..., features]`."""
     features: int
     use_bias: bool = True
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x):
         bound = 1.0 / math.sqrt(x.shape[-1])
-        y = x @ self.param("kernel", _uniform(bound), (x.shape[-1], self.features))
+        y = matmul(x, self.param("kernel", _uniform(bound), (x.shape[-1], self.features)), self.compute_dtype)
         if self.use_bias:
             y = y + self.param("bias", _uniform(bound), (self.features,))
         return y
@@ -210,10 +224,11 @@ class Block(nn.Module):
     features: int
     kernel_size: int
     conv: str = "einsum"
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x):
-        x = Conv1d(self.features, self.kernel_size, conv=self.conv)(x)
+        x = Conv1d(self.features, self.kernel_size, conv=self.conv, compute_dtype=self.compute_dtype)(x)
         return mish(GroupNorm()(x))
 
 
@@ -225,12 +240,14 @@ class ResidualTemporalBlock(nn.Module):
     features: int
     kernel_size: int
     conv: str = "einsum"
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x, tproj):
-        h = Block(self.features, self.kernel_size, self.conv)(x) + tproj[:, None, :]
-        h = Block(self.features, self.kernel_size, self.conv)(h)
-        residual = x if x.shape[-1] == self.features else Conv1d(self.features, 1, conv=self.conv)(x)
+        h = Block(self.features, self.kernel_size, self.conv, self.compute_dtype)(x) + tproj[:, None, :]
+        h = Block(self.features, self.kernel_size, self.conv, self.compute_dtype)(h)
+        residual = x if x.shape[-1] == self.features else Conv1d(
+            self.features, 1, conv=self.conv, compute_dtype=self.compute_dtype)(x)
         return h + residual
 
 
@@ -254,22 +271,26 @@ class LinearAttention(nn.Module):
     """
     heads: int = 4
     dim_head: int = 32
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x):
         b, length, c = x.shape
-        qkv = Dense(3 * self.heads * self.dim_head, use_bias=False)(x)
+        qkv = Dense(3 * self.heads * self.dim_head, use_bias=False, compute_dtype=self.compute_dtype)(x)
         q, k, v = jnp.split(qkv.reshape(b, length, 3, self.heads, self.dim_head), 3, axis=2)
         q, k, v = q[:, :, 0], k[:, :, 0], v[:, :, 0]
         q = q * self.dim_head ** -0.5
         k = jax.nn.softmax(k, axis=1)
         context = jnp.einsum("bnhd,bnhe->bhde", k, v)
         out = jnp.einsum("bhde,bnhd->bnhe", context, q).reshape(b, length, self.heads * self.dim_head)
-        return Dense(c)(out)
+        return Dense(c, compute_dtype=self.compute_dtype)(out)
 
 
 class TemporalUNet(nn.Module):
     """Diffuser temporal U-Net. `apply(params, x [B,T,C], t [B] int) -> [B,T,C]` (epsilon or x0 prediction).
+
+    `compute_dtype` ("float32" default, or "bfloat16") is the operand type of every matmul (`matmul`); it does not
+    change the parameters (float32, the same tree either way), so a float32-trained model can sample in bfloat16.
 
     `horizon` must be divisible by 2^(len(dim_mults)-1) and `dim * m` by 8 for every multiplier (GroupNorm(8)).
     With C = 14, T = 8 and the defaults it has 3,956,302 parameters.
@@ -281,12 +302,15 @@ class TemporalUNet(nn.Module):
     kernel_size: int = 5
     attention: bool = False
     conv: str = "einsum"
+    compute_dtype: str = "float32"
 
     def __post_init__(self):
         if isinstance(self.dim_mults, list):
             object.__setattr__(self, "dim_mults", tuple(self.dim_mults))
         validate_unet_args(self.horizon, self.transition_dim, self.dim, self.dim_mults, self.kernel_size,
                            self.conv)
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            raise ValueError(f"TemporalUNet: compute_dtype must be one of {COMPUTE_DTYPES}, got {self.compute_dtype!r}")
         super().__post_init__()
 
     @nn.compact
@@ -296,44 +320,45 @@ class TemporalUNet(nn.Module):
                              f"got {x.shape}")
         if t.shape != (x.shape[0],):
             raise ValueError(f"TemporalUNet expects t of shape [{x.shape[0]}], got {t.shape}")
-        k, conv = self.kernel_size, self.conv
+        k, conv, cd = self.kernel_size, self.conv, self.compute_dtype
         temb = sinusoidal_embedding(t, self.dim)
-        temb = Dense(self.dim)(mish(Dense(4 * self.dim)(temb)))
+        temb = Dense(self.dim, compute_dtype=cd)(mish(Dense(4 * self.dim, compute_dtype=cd)(temb)))
 
         dims = [self.transition_dim] + [self.dim * m for m in self.dim_mults]
         levels = list(zip(dims[:-1], dims[1:]))
         widths = ([d for _, d_out in levels for d in (d_out, d_out)] + [dims[-1]] * 2
                   + [d for d_in, _ in reversed(levels[1:]) for d in (d_in, d_in)])
         # every block's Linear(32 -> width) of Mish(temb) in one matmul (same parameters, one kernel)
-        tproj = iter(jnp.split(Dense(sum(widths), name="time_proj")(mish(temb)), np.cumsum(widths)[:-1], axis=-1))
+        tproj = Dense(sum(widths), name="time_proj", compute_dtype=cd)(mish(temb))
+        tproj = iter(jnp.split(tproj, np.cumsum(widths)[:-1], axis=-1))
 
         h, skips = x, []
         for i, (_, d_out) in enumerate(levels):
-            h = ResidualTemporalBlock(d_out, k, conv)(h, next(tproj))
-            h = ResidualTemporalBlock(d_out, k, conv)(h, next(tproj))
+            h = ResidualTemporalBlock(d_out, k, conv, cd)(h, next(tproj))
+            h = ResidualTemporalBlock(d_out, k, conv, cd)(h, next(tproj))
             h = self._maybe_attention(h)
             skips.append(h)
             if i < len(levels) - 1:
-                h = Conv1d(d_out, 3, stride=2, conv=conv)(h)
+                h = Conv1d(d_out, 3, stride=2, conv=conv, compute_dtype=cd)(h)
 
-        h = ResidualTemporalBlock(dims[-1], k, conv)(h, next(tproj))
+        h = ResidualTemporalBlock(dims[-1], k, conv, cd)(h, next(tproj))
         h = self._maybe_attention(h)
-        h = ResidualTemporalBlock(dims[-1], k, conv)(h, next(tproj))
+        h = ResidualTemporalBlock(dims[-1], k, conv, cd)(h, next(tproj))
 
         for d_in, _ in reversed(levels[1:]):
             h = jnp.concatenate([h, skips.pop()], axis=-1)
-            h = ResidualTemporalBlock(d_in, k, conv)(h, next(tproj))
-            h = ResidualTemporalBlock(d_in, k, conv)(h, next(tproj))
+            h = ResidualTemporalBlock(d_in, k, conv, cd)(h, next(tproj))
+            h = ResidualTemporalBlock(d_in, k, conv, cd)(h, next(tproj))
             h = self._maybe_attention(h)
-            h = Upsample1d(d_in, conv)(h)
+            h = Upsample1d(d_in, conv, cd)(h)
 
-        h = Block(self.dim, k, conv)(h)
-        return Conv1d(self.transition_dim, 1, conv=conv)(h)
+        h = Block(self.dim, k, conv, cd)(h)
+        return Conv1d(self.transition_dim, 1, conv=conv, compute_dtype=cd)(h)
 
     def _maybe_attention(self, h):
         if not self.attention:
             return h
-        return h + LinearAttention()(ChannelLayerNorm()(h))
+        return h + LinearAttention(compute_dtype=self.compute_dtype)(ChannelLayerNorm()(h))
 
 
 def validate_unet_args(horizon, transition_dim, dim, dim_mults, kernel_size, conv="einsum"):
