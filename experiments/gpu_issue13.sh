@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One GPU-machine call for issue 13's measurements, each step in its own process and time limit, cheapest-to-lose
 # last: (1) `StitchOPE.estimate` at hopper shapes with the D = 256 DDPM sampler, 1 and 5 trials per call, median of
-# 3 warm runs, compile apart; (2) the same with DDIM at 32 steps; (3) diffusion training steps/s at batch 128 and
+# 3 warm runs, compile apart; (2) the same with DDIM at 32 steps, and DDPM with bfloat16 matmuls; (3) diffusion training steps/s at batch 128 and
 # 1024; (4) the DDIM trade-off on the hopper suite (experiments/sampler_sweep.py: metrics and seconds per sampler,
 # 5 trials), only when the trained hopper denoiser is there (runs/benchmark/hopper/eval/stitch/denoiser, from
 # experiments/gpu_benchmark.sh: carry runs/benchmark/hopper; that run's STITCH-OPE row is the DDPM reference).
@@ -23,6 +23,8 @@ step() {  # step NAME SECONDS command...
 step ddpm 200 python3 experiments/bench_estimate.py --trials 1,5 --repeats 3 --out "$work/estimate_ddpm.json"
 step ddim32 70 python3 experiments/bench_estimate.py --trials 1,5 --repeats 3 --sampler ddim --sampler-steps 32 \
   --eta 0 --out "$work/estimate_ddim32.json"
+step ddpm_bf16 200 python3 experiments/bench_estimate.py --trials 1,5 --repeats 3 --matmul-dtype bfloat16 \
+  --out "$work/estimate_ddpm_bf16.json"
 step train 110 python3 experiments/bench_train.py --batch 128 1024 --conv einsum --block 500 --repeats 3 \
   --out "$work/train.json"
 run=runs/benchmark/hopper/eval; den=$run/stitch/denoiser
