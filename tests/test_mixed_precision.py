@@ -34,8 +34,8 @@ def test_unet_in_bfloat16_keeps_parameters_and_stays_within_bfloat16_error():
     params = init_params(model, jax.random.PRNGKey(0))
     x = jax.random.normal(jax.random.PRNGKey(1), (6, T, S + A))
     t = jnp.array([0, 1, 2, 3, 5, 7])
-    full = model.apply(params, x, t)
-    half = model.clone(compute_dtype="bfloat16").apply(params, x, t)  # the same parameter tree
+    full = jax.jit(model.apply)(params, x, t)
+    half = jax.jit(model.clone(compute_dtype="bfloat16").apply)(params, x, t)  # the same parameter tree
     assert half.dtype == jnp.float32
     rel = float(jnp.linalg.norm(half - full) / jnp.linalg.norm(full))
     assert 0.0 < rel < 0.03  # changed (bfloat16 is used) by a few bfloat16 ulps (2^-8 = 0.4 %) per layer
