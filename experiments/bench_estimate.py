@@ -104,7 +104,7 @@ def build(args, unroll):
                     T_gen=T_gen, n_samples=n_samples, gamma=0.99, score_mode=args.score_mode,
                     init_states=obs[:100], is_terminal=hopper_is_terminal, unroll=unroll,
                     sampler=SamplerConfig(method=args.sampler, steps=args.sampler_steps, eta=args.eta,
-                                                  matmul_dtype=args.matmul_dtype))
+                                          matmul_dtype=args.matmul_dtype))
     return est, policy.init_stack(k_tgt, n_policies), config
 
 

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # One GPU-machine call for issue 13's measurements, each step in its own process and time limit, cheapest-to-lose
 # last: (1) `StitchOPE.estimate` at hopper shapes with the D = 256 DDPM sampler, 1 and 5 trials per call, median of
-# 3 warm runs, compile apart; (2) the same with DDIM at 32 steps, and DDPM with bfloat16 matmuls; (3) diffusion training steps/s at batch 128 and
-# 1024; (4) the DDIM trade-off on the hopper suite (experiments/sampler_sweep.py: metrics and seconds per sampler,
+# 3 warm runs, compile apart; (2) the same with DDIM at 32 steps, and DDPM with bfloat16 matmuls; (3) diffusion
+# training steps/s at batch 128 and 1024; (4) the DDIM trade-off on the hopper suite (experiments/sampler_sweep.py: metrics and seconds per sampler,
 # 5 trials), only when the trained hopper denoiser is there (runs/benchmark/hopper/eval/stitch/denoiser, from
 # experiments/gpu_benchmark.sh: carry runs/benchmark/hopper; that run's STITCH-OPE row is the DDPM reference).
 # Run from the repo root with .gpu-wheels carried:

@@ -11,7 +11,7 @@ from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.sampler import SamplerConfig, sample_chunk_from_noise
 from stitch_jax.diffusion.schedule import cosine_schedule
 from stitch_jax.diffusion.train import TrainedDiffusion, make_model
-from stitch_jax.diffusion.unet import TemporalUNet, init_params, matmul
+from stitch_jax.diffusion.unet import Conv1d, TemporalUNet, Upsample1d, init_params, matmul
 from conftest import unit_gaussian_score
 
 S, A, T, D = 3, 1, 4, 8
@@ -39,6 +39,20 @@ def test_unet_in_bfloat16_keeps_parameters_and_stays_within_bfloat16_error():
     assert half.dtype == jnp.float32
     rel = float(jnp.linalg.norm(half - full) / jnp.linalg.norm(full))
     assert 0.0 < rel < 0.03  # changed (bfloat16 is used) by a few bfloat16 ulps (2^-8 = 0.4 %) per layer
+
+
+@pytest.mark.parametrize("layer", [Conv1d(6, 5), Conv1d(6, 3, stride=2), Upsample1d(6)],
+                         ids=["conv_k5", "conv_stride2", "upsample"])
+def test_lax_and_einsum_layers_round_alike_in_bfloat16(layer):
+    x = jax.random.normal(jax.random.PRNGKey(5), (2, 8, 4))
+    params = layer.init(jax.random.PRNGKey(6), x)
+    out = {(conv, cd): jax.jit(layer.clone(conv=conv, compute_dtype=cd).apply)(params, x)
+           for conv in ("einsum", "lax") for cd in ("float32", "bfloat16")}
+    # the same bfloat16-rounded operands, float32 sums (in another order): the two paths agree far below the
+    # bfloat16 rounding they both show against float32
+    rounding = float(jnp.abs(out["lax", "bfloat16"] - out["lax", "float32"]).max())
+    assert rounding > 1e-3
+    np.testing.assert_allclose(out["lax", "bfloat16"], out["einsum", "bfloat16"], atol=1e-5)
 
 
 def test_unknown_compute_dtype_is_refused():

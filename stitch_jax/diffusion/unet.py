@@ -101,6 +101,17 @@ def matmul(x, w, compute_dtype: str = "float32"):
     return jnp.matmul(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
 
 
+def lax_conv(x, kernel, compute_dtype: str = "float32", **conv_args):
+    """`lax.conv_general_dilated(x [B,L,Ci], kernel [k,Ci,Co], **conv_args)` in NWC / WIO layout, with operands and
+    accumulation as `matmul`'s for `compute_dtype`."""
+    dimension_numbers = ("NWC", "WIO", "NWC")
+    if compute_dtype == "float32":
+        return lax.conv_general_dilated(x, kernel, dimension_numbers=dimension_numbers, **conv_args)
+    return lax.conv_general_dilated(x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16),
+                                    dimension_numbers=dimension_numbers, preferred_element_type=jnp.float32,
+                                    **conv_args)
+
+
 def _shifted_taps(x, kernel_size, stride):
     """Stack the inputs each output position sees: `x [B,L,Ci]` -> (`taps [B,L_out,k',Ci]`, lo, hi).
 
@@ -126,7 +137,7 @@ class Conv1d(nn.Module):
     """Conv1d with "same" padding k//2 and optional stride 2 (output length ceil(L/stride)).
 
     `[B,L,Ci]` -> `[B,L_out,features]`; kernel `[k, Ci, features]`, PyTorch-style uniform init. `compute_dtype`:
-    see `matmul` (the "lax" convolution is always float32).
+    see `matmul`.
     """
     features: int
     kernel_size: int
@@ -142,8 +153,7 @@ class Conv1d(nn.Module):
         kernel = self.param("kernel", _uniform(bound), (self.kernel_size, cin, self.features))
         if self.conv == "lax":
             pad = self.kernel_size // 2
-            y = lax.conv_general_dilated(x, kernel, (self.stride,), [(pad, pad)],
-                                         dimension_numbers=("NWC", "WIO", "NWC"))
+            y = lax_conv(x, kernel, self.compute_dtype, window_strides=(self.stride,), padding=[(pad, pad)])
         elif self.kernel_size == 1 and self.stride == 1:
             y = matmul(x, kernel[0], self.compute_dtype)
         else:
@@ -173,8 +183,8 @@ class Upsample1d(nn.Module):
         kernel = self.param("kernel", _uniform(bound), (4, cin, self.features))
         bias = self.param("bias", _uniform(bound), (self.features,))
         if self.conv == "lax":
-            y = lax.conv_general_dilated(x, kernel[::-1], (1,), [(2, 2)], lhs_dilation=(2,),
-                                         dimension_numbers=("NWC", "WIO", "NWC"))
+            y = lax_conv(x, kernel[::-1], self.compute_dtype, window_strides=(1,), padding=[(2, 2)],
+                         lhs_dilation=(2,))
             return y + bias
         xp = jnp.pad(x, ((0, 0), (1, 1), (0, 0)))
         prev, nxt = xp[:, :length], xp[:, 2:]
@@ -308,9 +318,7 @@ class TemporalUNet(nn.Module):
         if isinstance(self.dim_mults, list):
             object.__setattr__(self, "dim_mults", tuple(self.dim_mults))
         validate_unet_args(self.horizon, self.transition_dim, self.dim, self.dim_mults, self.kernel_size,
-                           self.conv)
-        if self.compute_dtype not in COMPUTE_DTYPES:
-            raise ValueError(f"TemporalUNet: compute_dtype must be one of {COMPUTE_DTYPES}, got {self.compute_dtype!r}")
+                           self.conv, self.compute_dtype)
         super().__post_init__()
 
     @nn.compact
@@ -361,7 +369,7 @@ class TemporalUNet(nn.Module):
         return h + LinearAttention(compute_dtype=self.compute_dtype)(ChannelLayerNorm()(h))
 
 
-def validate_unet_args(horizon, transition_dim, dim, dim_mults, kernel_size, conv="einsum"):
+def validate_unet_args(horizon, transition_dim, dim, dim_mults, kernel_size, conv="einsum", compute_dtype="float32"):
     """Raise ValueError naming the first invalid U-Net argument."""
     for name, value in (("horizon", horizon), ("transition_dim", transition_dim), ("dim", dim),
                         ("kernel_size", kernel_size)):
@@ -380,3 +388,5 @@ def validate_unet_args(horizon, transition_dim, dim, dim_mults, kernel_size, con
                          f"for dim_mults={dim_mults}")
     if conv not in CONV_IMPLS:
         raise ValueError(f"TemporalUNet: conv must be one of {CONV_IMPLS}, got {conv!r}")
+    if compute_dtype not in COMPUTE_DTYPES:
+        raise ValueError(f"TemporalUNet: compute_dtype must be one of {COMPUTE_DTYPES}, got {compute_dtype!r}")
