@@ -12,13 +12,14 @@ results.md is printed and appended to OUT/sweep.md:
 
 `--setting 'NAME|KEY=VALUE|KEY=VALUE ...'` (repeatable, run in order; NAME alone = the common settings; a setting
 that raises gets a FAILED row and the sweep goes on). The common arguments are those of `python -m stitch_jax
-evaluate`. With `--share-denoiser`, STITCH-OPE's denoiser is trained once, by the first setting, into
-OUT/<first>/stitch/denoiser, and every later setting with the same seed and the same denoiser settings
-(`fit.stitch.diffusion`, `fit.stitch.diffusion_overrides`) loads it from there; a setting that changes either trains
-its own.
+evaluate`. With `--share-denoiser`, each distinct STITCH-OPE denoiser (seed, `fit.stitch.diffusion`,
+`fit.stitch.diffusion_overrides`) is trained once, by the first setting that needs it, into
+OUT/<that setting>/stitch/denoiser, and every later setting with the same three loads it from there; so settings
+over several seeds (`--setting 'a_s2|seed=2'`) train one denoiser per seed.
 """
 
 import argparse
+import json
 import pathlib
 
 from stitch_jax import cli, paths, runner
@@ -41,17 +42,22 @@ def first_table_rows(markdown: str) -> list:
     return lines[start + 2:end]
 
 
-def shared_denoiser(config: dict, first: dict, first_dir: pathlib.Path) -> dict:
-    """`config` loading the STITCH-OPE denoiser trained by the `first` setting's run in `first_dir`, when both train
-    the same one (same seed, diffusion and diffusion_overrides) and the first trains it (its diffusion is a config
-    file, not an already trained run directory); else `config` unchanged."""
-    mine, theirs = config["fit"].get("stitch", {}), first["fit"].get("stitch", {})
-    same = (config["seed"] == first["seed"] and mine.get("diffusion") == theirs.get("diffusion")
-            and mine.get("diffusion_overrides") == theirs.get("diffusion_overrides"))
-    if not same or "diffusion" not in mine or not paths.resolve(mine["diffusion"]).is_file():
+def shared_denoiser(config: dict, trainer: dict, trainer_dir: pathlib.Path) -> dict:
+    """`config` loading the STITCH-OPE denoiser trained by the `trainer` setting's run in `trainer_dir`, when both
+    train the same one (`denoiser_identity`) and the trainer trains it (its diffusion is a config file, not an
+    already trained run directory); else `config` unchanged."""
+    mine = config["fit"].get("stitch", {})
+    if denoiser_identity(config) != denoiser_identity(trainer) or "diffusion" not in mine \
+            or not paths.resolve(mine["diffusion"]).is_file():
         return config
-    stitch = {**mine, "diffusion": str(first_dir / "stitch" / "denoiser"), "diffusion_overrides": {}}
+    stitch = {**mine, "diffusion": str(trainer_dir / "stitch" / "denoiser"), "diffusion_overrides": {}}
     return {**config, "fit": {**config["fit"], "stitch": stitch}}
+
+
+def denoiser_identity(config: dict) -> str:
+    """What decides a setting's trained STITCH-OPE denoiser: its seed, diffusion and diffusion_overrides (JSON)."""
+    stitch = config["fit"].get("stitch", {})
+    return json.dumps([config["seed"], stitch.get("diffusion"), stitch.get("diffusion_overrides")], sort_keys=True)
 
 
 def parse_args(argv=None):
@@ -84,10 +90,11 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     suite = load_suite(common["task"], common["suite_root"])
     data = runner.config_dataset(suite, common)
-    first = names[0]
+    trainers = {}  # denoiser_identity -> the name of the first setting that trains that denoiser
     for name, config in configs.items():
-        if args.share_denoiser and name != first:
-            config = shared_denoiser(config, configs[first], out / first)
+        trainer = trainers.setdefault(denoiser_identity(config), name)
+        if args.share_denoiser and trainer != name:
+            config = shared_denoiser(config, configs[trainer], out / trainer)
         print(f"== {name}", flush=True)
         try:
             runner.run_evaluation(config, out / name, suite=suite, data=data, resume=True,

@@ -526,9 +526,10 @@ def _write_one_row(run_dir):
 
 
 def test_switch_sweep_share_denoiser_points_later_settings_at_the_first_ones(tmp_path, monkeypatch):
-    """--share-denoiser: a later setting with the first's seed and denoiser settings loads the first's trained
-    denoiser dir (no overrides); one with another seed or other diffusion_overrides keeps its own training; without
-    the flag every setting keeps its own."""
+    """--share-denoiser: a later setting with an earlier one's seed and denoiser settings loads the trained
+    denoiser dir of the first such setting (no overrides); the first with another seed or other
+    diffusion_overrides keeps its own training, and later settings of that seed load it; without the flag every
+    setting keeps its own."""
     sweep = _load_switch_sweep()
     seen = {}
 
@@ -540,13 +541,15 @@ def test_switch_sweep_share_denoiser_points_later_settings_at_the_first_ones(tmp
     monkeypatch.setattr(type(SUITE), "dataset", lambda self, n=None, key=None: None)
     common = ["--task", "pendulum", "--estimators", "stitch", "--no-progress", "--out", str(tmp_path),
               "--setting", "first", "--setting", "scale|fit.stitch.guidance.action_scale=0.5",
-              "--setting", "seed|seed=3", "--setting", "longer|fit.stitch.diffusion_overrides={\"steps\": 9}"]
+              "--setting", "seed|seed=3", "--setting", "longer|fit.stitch.diffusion_overrides={\"steps\": 9}",
+              "--setting", "seed_scale|seed=3|fit.stitch.guidance.action_scale=0.5"]
     sweep.main(common + ["--share-denoiser"])
     config_file = seen["first"]["diffusion"]
     assert config_file.endswith(".json")
     assert seen["scale"]["diffusion"] == str(tmp_path / "first" / "stitch" / "denoiser")
     assert seen["scale"]["diffusion_overrides"] == {} and seen["scale"]["guidance"]["action_scale"] == 0.5
     assert seen["seed"]["diffusion"] == config_file and seen["longer"]["diffusion"] == config_file
+    assert seen["seed_scale"]["diffusion"] == str(tmp_path / "seed" / "stitch" / "denoiser")
     sweep.main(common)
     assert seen["scale"]["diffusion"] == config_file
 
