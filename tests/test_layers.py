@@ -19,7 +19,7 @@ LAYERS = (
     ("envs",),
     ("diffusion",),
     ("policies",),
-    ("reward",),
+    ("reward", "termination"),
     ("estimators",),
     ("suites",),
     ("figures",),

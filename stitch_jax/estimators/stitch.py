@@ -32,6 +32,7 @@ from stitch_jax.estimators.base import BatchedEstimator
 from stitch_jax.estimators.synthetic import as_reward, load_or_train_diffusion
 from stitch_jax.keys import as_prng_key
 from stitch_jax.policies.scores import MODES, score
+from stitch_jax.termination import survival_weights
 
 RETURNS = ("full", "reference")
 
@@ -62,7 +63,9 @@ class StitchOPE(BatchedEstimator):
     action − a), "pretanh" (the pre-squash Gaussian's score at atanh a) or "diffusion", for the target; behavior_score_mode defaults to the same. task: a TaskSpec
     (initial states from `task.reset`, termination from `task.is_terminal`). init_states `[M, S]`: the pool of
     initial states used when there is no task (e.g. dataset episode starts). is_terminal overrides the task's.
-    returns: "full" (count the transition into termination) or "reference". sampler: SamplerConfig (default
+    returns: "full" (count the transition into termination) or "reference". termination_model: anything with
+    `predict(obs, act) -> P(terminal | s, a)` (`stitch_jax.termination.TerminationModel`) or None: when given, row t's
+    reward is weighted by its survival probability Π_{k<t} (1 − p(s_k, a_k)) on top of the task's predicate. sampler: SamplerConfig (default
     DDPM over all D steps; `SamplerConfig(method="ddim", steps=K, eta=0.0)` for K denoiser calls per chunk, the
     guidance rescaled to the step size as `stitch_jax.diffusion.guidance` says; `clip_denoised=True` clips x̂₀ to
     `x0_bounds`, which `fit` sets to the dataset's per-column range). unroll: unroll of the
@@ -82,7 +85,7 @@ class StitchOPE(BatchedEstimator):
                  T_gen: int | None = None, n_samples: int = 50, gamma: float | None = None,
                  score_mode: str = "autodiff", behavior_score_mode: str | None = None, task=None,
                  init_states=None, is_terminal: Callable | None = None, returns: str = "full",
-                 sampler: SamplerConfig | None = None, unroll: int = 1):
+                 sampler: SamplerConfig | None = None, termination_model=None, unroll: int = 1):
         S, A = diffusion.obs_dim, diffusion.act_dim
         self.guidance = GuidanceConfig.d4rl() if guidance is None else guidance
         if not isinstance(self.guidance, GuidanceConfig):
@@ -134,7 +137,15 @@ class StitchOPE(BatchedEstimator):
         self.behavior = behavior
         self.T_gen, self.n_samples, self.gamma = int(T_gen), int(n_samples), float(gamma)
         self.score_mode, self.behavior_score_mode = score_mode, behavior_score_mode
+        if termination_model is not None:
+            if not callable(getattr(termination_model, "predict", None)):
+                raise TypeError(f"termination_model needs a predict(obs, act) method, got "
+                                f"{type(termination_model).__name__}")
+            dims = (getattr(termination_model, "obs_dim", S), getattr(termination_model, "act_dim", A))
+            if dims != (S, A):
+                raise ValueError(f"termination_model has obs_dim/act_dim {dims}, the diffusion model {(S, A)}")
         self.task, self.returns, self.unroll = task, returns, int(unroll)
+        self.termination_model = termination_model
         self.init_states = None if init_states is None else jnp.asarray(init_states)
         self.is_terminal = is_terminal if is_terminal is not None else (task.is_terminal if task else None)
 
@@ -142,14 +153,17 @@ class StitchOPE(BatchedEstimator):
     @classmethod
     def fit(cls, transitions, target_policy, key, *, diffusion, reward=None, behavior=None, task=None,
             guidance: GuidanceConfig | None = None, progress: bool = True, reward_kwargs: dict | None = None,
-            bc_kwargs: dict | None = None, **kwargs) -> "StitchOPE":
+            bc_kwargs: dict | None = None, learned_termination: bool = False,
+            termination_kwargs: dict | None = None, **kwargs) -> "StitchOPE":
         """Fit what is missing from `transitions` and build the estimator.
 
         diffusion: a TrainedDiffusion, a run directory (latest checkpoint, `load_trained_diffusion`) or a
         DiffusionConfig (trained here with `train_diffusion`). reward: None (fit a RewardModel), "true"
         (the task's `true_reward`), or a reward object / function. behavior: `(policy, params)` or None
         (behavior cloning with `fit_behavior_cloning`, only when negative guidance needs it). Without a task,
-        initial states are the dataset's episode-start observations. Other keywords go to `StitchOPE(...)`.
+        initial states are the dataset's episode-start observations. `learned_termination=True` fits a
+        `TerminationModel` on the logged terminal flags (`termination_kwargs` go to its fit) and passes it as
+        `termination_model`. Other keywords go to `StitchOPE(...)`.
         """
         k_diff, k_reward, k_bc = jax.random.split(as_prng_key(key), 3)
         diffusion = load_or_train_diffusion(diffusion, transitions, k_diff, progress=progress, who="StitchOPE")
@@ -166,6 +180,15 @@ class StitchOPE(BatchedEstimator):
             from stitch_jax.policies.bc import fit_behavior_cloning
 
             behavior = fit_behavior_cloning(transitions, k_bc, progress=progress, **(bc_kwargs or {}))
+        if learned_termination:
+            from stitch_jax.termination import TerminationModel
+
+            if "termination_model" in kwargs:
+                raise ValueError("give either learned_termination=True or a termination_model, not both")
+            kwargs["termination_model"] = TerminationModel.fit(transitions, jax.random.fold_in(k_reward, 1),
+                                                               progress=progress, **(termination_kwargs or {}))
+        elif termination_kwargs:
+            raise ValueError("termination_kwargs given without learned_termination=True")
         if task is None:
             kwargs.setdefault("init_states", transitions.observations[transitions.episode_starts()])
         sampler = kwargs.get("sampler")
@@ -175,7 +198,8 @@ class StitchOPE(BatchedEstimator):
 
     # ------------------------------------------------------------------ the per-(trial, policy) program
     def model_tree(self):
-        return (self.diffusion, self.reward, None if self.behavior is None else self.behavior[1], self.init_states)
+        return (self.diffusion, self.reward, None if self.behavior is None else self.behavior[1], self.init_states,
+                self.termination_model)
 
     def dynamic_args(self):
         """Guidance numbers, the sampler's eta and γ, float32 on every call: new values reuse the compiled program."""
@@ -184,7 +208,7 @@ class StitchOPE(BatchedEstimator):
     def stitch_inputs(self, models, params, key):
         """What one policy's stitching starts from: (initial states [N, S] drawn from the task's reset or the pool,
         the stitching key, the target score, the behavior score or None), for `params` of one policy and one key."""
-        _, _, behavior_params, pool = models
+        _, _, behavior_params, pool = models[:4]
         k_init, k_stitch = jax.random.split(key)
         if self.task is not None:
             init = jax.vmap(self.task.reset)(jax.random.split(k_init, self.n_samples)).obs
@@ -208,6 +232,9 @@ class StitchOPE(BatchedEstimator):
         rollouts = stitch(diffusion, init, k_stitch, self.T_gen, target_score, behavior_score, guidance,
                           self.is_terminal, sampler=sampler, unroll=self.unroll)
         rewards = reward.predict(rollouts.states, rollouts.actions)
+        termination_model = models[4]
+        if termination_model is not None:
+            rewards = rewards * survival_weights(termination_model.predict(rollouts.states, rollouts.actions))
         returns = discounted_returns(rewards, rollouts.alive, gamma, reference=self.returns == "reference")
         return returns, first_nonfinite_step(rollouts, rewards), rollouts
 
