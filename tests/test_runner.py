@@ -329,6 +329,24 @@ def test_eval_configs_are_complete(task, samples, scale, window):
     assert "T_gen" not in stitch  # the oracle's horizon
 
 
+@pytest.mark.parametrize("task, window", [("hopper", 8), ("walker2d", 8), ("halfcheetah", 4)])
+def test_cpu_protocol_configs_are_complete(task, window):
+    """The MJX CPU decision protocols validate: STITCH-OPE and the FQE / DR / MBR baselines on 300k transitions,
+    2 trials, 8-16 generated rollouts from the task's small x0-prediction denoiser, the task's eval guidance."""
+    from stitch_jax.diffusion.config import DiffusionConfig
+
+    config = runner.load_config(f"experiments/configs/eval/{task}_cpu.json")
+    full = runner.load_config(f"experiments/configs/eval/{task}.json")
+    assert config["task"] == task and config["estimators"] == ["stitch", "fqe", "dr", "mbr"]
+    assert config["dataset_transitions"] == 300_000 and config["trials"] == 2
+    stitch = config["fit"]["stitch"]
+    assert 8 <= stitch["n_samples"] <= 16 and stitch["guidance"] == full["fit"]["stitch"]["guidance"]
+    raw = json.loads(pathlib.Path(stitch["diffusion"]).read_text())
+    assert raw.pop("task") == task
+    denoiser = DiffusionConfig.from_dict(raw)
+    assert (denoiser.horizon, denoiser.n_diffusion_steps, denoiser.predict_epsilon) == (window, 32, False)
+
+
 class BrokenRollouts(Lookup):
     def rollouts(self, target_params, key):
         raise RuntimeError("no rollouts today")
