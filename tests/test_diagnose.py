@@ -125,8 +125,9 @@ def test_traced_stitch_reproduces_the_clipped_sampler():
     key, score = jax.random.PRNGKey(1), unit_gaussian_score(3.0)
     guidance = GuidanceConfig.pendulum(action_scale=0.25)
     bounds = jnp.asarray([[-1.0, -2.0, -1.0], [3.0, 0.0, 2.5]])
-    traced = jax.jit(diagnose.trace_stitch, static_argnums=(3, 4, 5, 6, 7))(diff, init, key, T_GEN, score, None,
-                                                                           guidance, terminate_high, bounds)[0]
+    traced = jax.jit(diagnose.trace_stitch, static_argnums=(3, 4, 5, 6, 7))(
+        diff, init, key, T_GEN, score, None, guidance, terminate_high,
+        sampler=SamplerConfig(clip_denoised=True, x0_bounds=bounds))[0]
     clipped = stitch(diff, init, key, T_GEN, score, None, guidance, terminate_high,
                      sampler=SamplerConfig(clip_denoised=True, x0_bounds=bounds))
     np.testing.assert_allclose(traced.states, clipped.states, atol=1e-5)

@@ -15,6 +15,7 @@ from flax import struct
 
 from stitch_jax.data.normalize import Normalizer
 from stitch_jax.diffusion.guidance import GuidanceConfig
+from stitch_jax.diffusion.ddim import ddim_timesteps
 from stitch_jax.diffusion.sampler import SamplerConfig, sample_chunk
 from stitch_jax.diffusion.schedule import cosine_schedule
 from stitch_jax.diffusion.stitching import Rollouts, discounted_returns, num_chunks, stitch
@@ -303,3 +304,61 @@ def test_guide_x0_moves_the_clean_estimate_so_its_effect_is_scaled_by_the_poster
     with pytest.raises(ValueError, match="guide_x0"):
         sample_chunk(make_diffusion(D=D), cond[:4], key, constant, None,
                      GuidanceConfig(**base, guide_x0=True, reconstruction_scale=0.3))
+
+
+@pytest.mark.parametrize("sampler, guidance", [
+    (SamplerConfig(), GuidanceConfig.pendulum(action_scale=0.25, reconstruction_scale=0.3)),
+    (SamplerConfig(method="ddim", steps=4, eta=0.5), GuidanceConfig.pendulum(action_scale=0.25)),
+], ids=["ddpm_reconstruction", "ddim"])
+def test_record_returns_the_sampler_s_own_steps_and_changes_no_window(sampler, guidance):
+    """The recorded steps chain (each step's input is the previous one's output, the last output is the window),
+    their parts add up to the output, and with unit-row pendulum guidance of a 1-D action every guide is ±0.25 raw
+    per training step spanned and every reconstruction push has norm 0.3 (normalised): known values; the windows
+    are the unrecorded ones, bit for bit."""
+    n, D = 64, 8  # DDIM: 4 steps of 2 training steps
+    diff = make_diffusion(D=D)
+    cond = jnp.asarray(np.random.default_rng(3).normal(0, 1, (n, S)), jnp.float32)
+    key, score = jax.random.PRNGKey(9), unit_gaussian_score(3.0)
+    run = jax.jit(sample_chunk, static_argnums=(3, 4), static_argnames=("sampler", "record"))
+    plain = run(diff, cond, key, score, None, guidance, sampler=sampler)
+    window, steps = run(diff, cond, key, score, None, guidance, sampler=sampler, record=lambda step: step)
+    np.testing.assert_array_equal(window, plain)
+    K = sampler.n_steps(D)
+    levels = np.arange(D - 1, -1, -1) if sampler.method == "ddpm" else ddim_timesteps(D, K)[::-1]
+    np.testing.assert_array_equal(steps.t, levels)
+    assert steps.x.shape == (K, n, 4, S + A) and steps.cond_states.shape == (K, n, S)
+    np.testing.assert_array_equal(steps.x[1:], steps.x_next[:-1])
+    np.testing.assert_allclose(NORM.unnormalize(steps.x_next[-1]).at[:, 0, :S].set(cond), window, atol=1e-6)
+    push = 0.0 if steps.push is None else steps.push
+    moved = (steps.guided + push + steps.noise).at[:, :, 0, :S].set(steps.x_next[:, :, 0, :S])
+    np.testing.assert_allclose(moved, steps.x_next, atol=1e-6)
+    conditioned = jnp.broadcast_to(NORM.take(0, S).normalize(cond), (K, n, S))
+    np.testing.assert_array_equal(steps.x_next[:, :, 0, :S], conditioned)
+    actions = NORM.unnormalize(steps.mean)[..., S:]
+    gp = 3.0 - actions  # the unit Gaussian score at the unguided actions, made a unit row
+    expected = 0.25 * (D / K) * gp / (np.abs(gp) + 1e-6)  # DDIM: weight D / K, the training steps spanned
+    np.testing.assert_allclose(NORM.unnormalize(steps.guided)[..., S:] - actions, expected, rtol=1e-4, atol=1e-6)
+    assert np.all(steps.noise[-1] == 0.0) and np.all(np.any(steps.noise[:-1] != 0.0, axis=(1, 2, 3)))
+    if sampler.method == "ddpm":
+        norm = np.linalg.norm(steps.push, axis=-1)  # 0.3 ‖g‖ / (‖g‖ + 1e-6): just below 0.3 where g is small
+        assert np.all(norm <= 0.3 + 1e-6) and np.all(norm > 0.3 * (1 - 1e-3))
+    else:
+        assert steps.push is None
+    with pytest.raises(TypeError, match="record must be a function"):
+        sample_chunk(diff, cond, key, score, None, guidance, sampler=sampler, record="x")
+
+
+def test_stitch_records_every_chunk_and_changes_no_rollout(stitched):
+    """`stitch(record=...)` stacks the records [C, D, ...]; chunk c's recorded conditioning states are the stored
+    rows c·(T−1) (a live rollout's state, or the initial state of an ended one); the rollouts are the unrecorded
+    ones, bit for bit."""
+    diff, init, key, ro = stitched
+    T, C = T_STITCH, num_chunks(T_GEN, T_STITCH)
+    run = jax.jit(stitch, static_argnums=(3, 4, 5, 7), static_argnames=("record",))
+    recorded, conds = run(diff, init, key, T_GEN, None, None, GuidanceConfig.unguided(), terminate_high,
+                          record=lambda step: step.cond_states)
+    for name in Rollouts._fields:
+        np.testing.assert_array_equal(getattr(recorded, name), getattr(ro, name))
+    assert conds.shape == (C, 8, N_STITCH, S)
+    for c in range(C):
+        np.testing.assert_array_equal(conds[c], jnp.broadcast_to(ro.states[:, c * (T - 1)], (8, N_STITCH, S)))

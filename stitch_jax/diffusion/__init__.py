@@ -10,6 +10,7 @@ __getattr__, __dir__ = lazy_namespace(__name__, {
     "train_diffusion": "train", "TrainedDiffusion": "train", "DiffusionTrainState": "train",
     "load_trained_diffusion": "train", "export_trained_diffusion": "train",
     "GuidanceConfig": "guidance",
-    "sample_chunk": "sampler", "SamplerConfig": "sampler",
+    "sample_chunk": "sampler", "SamplerConfig": "sampler", "SamplerStep": "sampler",
+    "ddpm_step": "sampler", "ddim_step": "sampler",
     "stitch": "stitching", "Rollouts": "stitching",
 })

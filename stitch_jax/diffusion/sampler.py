@@ -18,6 +18,11 @@ the posterior's, and the guide weighted by `span_weights` (the training steps th
 deterministic given the initial noise. Either prediction mode (epsilon or x0) of the denoiser works.
 Reconstruction guidance is implemented for DDPM only.
 
+Each step is a named function, `ddpm_step` or `ddim_step` (the chunk's fixed inputs as a `ChunkContext`, x_t and
+the step's inputs -> a `SamplerStep`), and `sample_chunk` scans one of them. `sample_chunk(..., record=fn)`
+also returns `fn(step)` of every step, stacked along a leading `[K]` axis (Diffuser's `return_chain`, with the
+record chosen by the caller), so a diagnosis reads the sampler's own steps instead of a copy of them.
+
 x̂₀ clipping (`SamplerConfig(clip_denoised=True, x0_bounds=[lo, hi])`, issue #12; off by default, as in the
 reference's `clip_denoised=False`): at every step the denoiser's clean estimate x̂₀ is clipped, per column, to the
 box [lo, hi] (raw units `[2, S+A]`, in practice the dataset's range: `StitchOPE.fit` fills it in) before μ is
@@ -26,14 +31,16 @@ formed, and in DDIM ε̂ is recomputed from the clipped x̂₀. It is the DDPM s
 of the logged states, so an out-of-range window cannot condition the next chunk and compound.
 """
 
+import dataclasses
 import math
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from stitch_jax.diffusion.ddim import ddim_steps, ddim_timesteps, ddim_update
+from stitch_jax.diffusion.ddim import DDIMSteps, ddim_steps, ddim_timesteps, ddim_update
 from stitch_jax.diffusion.guidance import GuidanceConfig, Score, guide_actions, span_weights
 from stitch_jax.diffusion.losses import denoise_mean
 from stitch_jax.diffusion.reconstruction import reconstruction_step
@@ -134,16 +141,110 @@ def _check_cond_states(cond_states, obs_dim: int):
     return cond_states
 
 
+class SamplerStep(NamedTuple):
+    """One denoising step of a chunk, as `sample_chunk`'s `record` sees it. Windows are `[n, T, S+A]` in normalised
+    units (`diffusion.normalizer.unnormalize` gives raw ones).
+
+    t: the step's level (int32 `[]`: DDPM t = D−1 .. 0, DDIM τ_K .. τ_1). x: its input x_t (row 0's state
+    conditioned). mean: the mean of x_{t−1} the denoiser gives, before guidance (with `GuidanceConfig.guide_x0`, the
+    posterior mean of the guided x̂₀). guided: that mean after guidance (`mean` itself without guidance or with
+    `guide_x0`). push: the reconstruction-guidance push, None when that is off. noise: the noise added, σ z (0 at
+    DDPM's t = 0). x_next: x_{t−1} = guided + push + noise with row 0's state conditioned. cond_states: the chunk's
+    raw conditioning states `[n, S]`.
+    """
+
+    t: jax.Array
+    x: jax.Array
+    mean: jax.Array
+    guided: jax.Array
+    push: jax.Array | None
+    noise: jax.Array
+    x_next: jax.Array
+    cond_states: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class ChunkContext:
+    """What every denoising step of one chunk shares (`sample_chunk_from_noise` checks and builds it).
+
+    diffusion: the TrainedDiffusion; model: its denoiser module at the sampler's matmul dtype; cond_states `[n, S]`
+    raw and cond `[n, S]` normalised; the scores and `guidance` as in `sample_chunk`; x0_clip `[2, S+A]`: the
+    normalised bounds of x̂₀, None: no clip.
+    """
+
+    diffusion: Any
+    model: Any
+    cond_states: jax.Array
+    cond: jax.Array
+    target_score: Score | None
+    behavior_score: Score | None
+    guidance: GuidanceConfig
+    x0_clip: jax.Array | None
+
+    def condition(self, x):
+        """`x [n, T, S+A]` (normalised) with row 0's state set to the conditioning state."""
+        return x.at[:, 0, :self.diffusion.obs_dim].set(self.cond)
+
+    def guide(self, mu, t, weight):
+        """The guided mean (normalised; `guidance.guide_actions` in raw units), `mu` itself without guidance."""
+        if not self.guidance.enabled:
+            return mu
+        d = self.diffusion
+        m = guide_actions(self.guidance, d.normalizer.unnormalize(mu), self.cond_states, d.obs_dim,
+                          self.target_score, self.behavior_score, t, d.config.n_diffusion_steps, weight=weight)
+        return d.normalizer.normalize(m)
+
+
+def ddpm_step(ctx: ChunkContext, x, t, noise) -> SamplerStep:
+    """One guided DDPM step from level `t` (int32 `[]`): x_t `[n, T, S+A]` and its noise draw z (both normalised)
+    -> the step, `x_next` = x_{t−1}. Posterior mean and std, then the guide (on the mean; with `guide_x0` on x̂₀;
+    with reconstruction guidance plus its push), then σ z (none at t = 0)."""
+    d, guidance = ctx.diffusion, ctx.guidance
+    push = None
+    if guidance.enabled and guidance.reconstruction_scale > 0:
+        mean, sigma, push = reconstruction_step(d, x, t, ctx.cond_states, ctx.target_score, ctx.behavior_score,
+                                                guidance, model=ctx.model)
+        guided = ctx.guide(mean, t, None)
+        moved = guided + push
+    elif guidance.enabled and guidance.guide_x0:
+        mean, sigma = denoise_mean(ctx.model, d.params, d.schedule, x, jnp.full((x.shape[0],), t, jnp.int32),
+                                   d.config.predict_epsilon, x0_clip=ctx.x0_clip,
+                                   x0_guide=lambda x0: ctx.guide(x0, t, None))
+        guided = moved = mean
+    else:
+        mean, sigma = denoise_mean(ctx.model, d.params, d.schedule, x, jnp.full((x.shape[0],), t, jnp.int32),
+                                   d.config.predict_epsilon, x0_clip=ctx.x0_clip)
+        guided = moved = ctx.guide(mean, t, None)
+    noise = jnp.where(t > 0, sigma, 0.0) * noise
+    return SamplerStep(t, x, mean, guided, push, noise, ctx.condition(moved + noise), ctx.cond_states)
+
+
+def ddim_step(ctx: ChunkContext, x, step: DDIMSteps, weight, noise) -> SamplerStep:
+    """One guided DDIM step from level τ_j to τ_{j−1}: x `[n, T, S+A]` and noise z (normalised), `step` its
+    `DDIMSteps` scalars, `weight` its guidance weight (`span_weights`) -> the step, `x_next` = mean + guide + σ z."""
+    d = ctx.diffusion
+    out = ctx.model.apply(d.params, x, jnp.full((x.shape[0],), step.t, jnp.int32))
+    mean, sigma = ddim_update(x, out, step, d.config.predict_epsilon, x0_clip=ctx.x0_clip)
+    guided = ctx.guide(mean, step.t, weight)
+    noise = sigma * noise
+    return SamplerStep(step.t, x, mean, guided, None, noise, ctx.condition(guided + noise), ctx.cond_states)
+
+
 def sample_chunk(diffusion, cond_states, key, target_score: Score | None, behavior_score: Score | None,
-                 guidance: GuidanceConfig, *, sampler: SamplerConfig | None = None, unroll: int = 1):
+                 guidance: GuidanceConfig, *, sampler: SamplerConfig | None = None, unroll: int = 1,
+                 record: Callable[[SamplerStep], Any] | None = None):
     """Sample n windows `[n, T, S+A]` in raw units, row 0's state fixed to `cond_states [n, S]` (raw).
 
     `diffusion` is a TrainedDiffusion (config.horizon T, config.n_diffusion_steps D, config.predict_epsilon,
     obs_dim S, act_dim A, params, schedule, normalizer over S+A, model). Scores take raw `(obs [..., S],
     act [..., A])` and return `[..., A]`; they are not called when `guidance.k_guide == 0`. `sampler` (default
-    DDPM) picks the reverse process; `unroll` is passed to the scan over its K steps. All the chunk's noise is
-    one draw `[K+1, n, T, S+A]` from `key` (`sample_chunk_from_noise`). Jittable and vmappable; the same key
-    gives the same windows.
+    DDPM) picks the reverse process (`ddpm_step` or `ddim_step`, scanned); `unroll` is passed to the scan over its
+    K steps. All the chunk's noise is one draw `[K+1, n, T, S+A]` from `key` (`sample_chunk_from_noise`).
+    Jittable and vmappable; the same key gives the same windows.
+
+    `record(step: SamplerStep) -> pytree`, evaluated inside the scan at every step: returns `(windows, records)`
+    with the records stacked along a leading `[K]` axis in sampling order. None (default): the windows alone, and
+    the same program as without the argument.
     """
     sampler = SamplerConfig() if sampler is None else sampler
     n_steps = sampler.n_steps(diffusion.config.n_diffusion_steps)
@@ -152,13 +253,16 @@ def sample_chunk(diffusion, cond_states, key, target_score: Score | None, behavi
     # all the chunk's noise in one draw, so the scan body launches no random-number kernels
     noise = jax.random.normal(key, shape, jnp.float32)
     return sample_chunk_from_noise(diffusion, cond_states, noise, target_score, behavior_score, guidance,
-                                   sampler=sampler, unroll=unroll)
+                                   sampler=sampler, unroll=unroll, record=record)
 
 
 def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score | None, behavior_score: Score | None,
-                            guidance: GuidanceConfig, *, sampler: SamplerConfig | None = None, unroll: int = 1):
+                            guidance: GuidanceConfig, *, sampler: SamplerConfig | None = None, unroll: int = 1,
+                            record: Callable[[SamplerStep], Any] | None = None):
     """`sample_chunk` with its noise given: `noise [K+1, n, T, S+A]`, row 0 the initial x, row k the k-th step's."""
     sampler = SamplerConfig() if sampler is None else sampler
+    if record is not None and not callable(record):
+        raise TypeError(f"record must be a function of a SamplerStep or None, got {type(record).__name__}")
     S, A = diffusion.obs_dim, diffusion.act_dim
     T, D = diffusion.config.horizon, diffusion.config.n_diffusion_steps
     K = sampler.n_steps(D)
@@ -187,47 +291,21 @@ def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score |
         sampler.check_bounds(S + A)
         x0_clip = normalizer.normalize(jnp.asarray(sampler.x0_bounds, jnp.float32))
     cond = normalizer.take(0, S).normalize(cond_states)
-    model, params, schedule = diffusion.model, diffusion.params, diffusion.schedule
+    model = diffusion.model
     if sampler.matmul_dtype != "float32":
         model = model.clone(compute_dtype=sampler.matmul_dtype)
-    predict_epsilon = diffusion.config.predict_epsilon
-
-    def condition(x):
-        return x.at[:, 0, :S].set(cond)
-
-    def guide(mu, t, weight):
-        if not guidance.enabled:
-            return mu
-        m = guide_actions(guidance, normalizer.unnormalize(mu), cond_states, S, target_score, behavior_score, t, D,
-                          weight=weight)
-        return normalizer.normalize(m)
-
-    def ddpm_step(x, inputs):
-        t, noise = inputs
-        if reconstruct:
-            mu, sigma, push = reconstruction_step(diffusion, x, t, cond_states, target_score, behavior_score, guidance,
-                                                  model=model)
-            x = guide(mu, t, None) + push + jnp.where(t > 0, sigma, 0.0) * noise
-        elif guide_x0:
-            mu, sigma = denoise_mean(model, params, schedule, x, jnp.full((n,), t, jnp.int32), predict_epsilon,
-                                     x0_clip=x0_clip, x0_guide=lambda x0: guide(x0, t, None))
-            x = mu + jnp.where(t > 0, sigma, 0.0) * noise
-        else:
-            mu, sigma = denoise_mean(model, params, schedule, x, jnp.full((n,), t, jnp.int32), predict_epsilon,
-                                     x0_clip=x0_clip)
-            x = guide(mu, t, None) + jnp.where(t > 0, sigma, 0.0) * noise
-        return condition(x), None
-
-    def ddim_step(x, inputs):
-        step, weight, noise = inputs
-        out = model.apply(params, x, jnp.full((n,), step.t, jnp.int32))
-        mu, sigma = ddim_update(x, out, step, predict_epsilon, x0_clip=x0_clip)
-        return condition(guide(mu, step.t, weight) + sigma * noise), None
+    ctx = ChunkContext(diffusion, model, cond_states, cond, target_score, behavior_score, guidance, x0_clip)
 
     if sampler.method == "ddpm":
-        body, steps = ddpm_step, (jnp.arange(D - 1, -1, -1, dtype=jnp.int32), noise[1:])
+        step_fn, steps = ddpm_step, (jnp.arange(D - 1, -1, -1, dtype=jnp.int32), noise[1:])
     else:
         weights = span_weights(ddim_timesteps(D, K), D, guidance.adaptive)[::-1].copy()
-        body, steps = ddim_step, (ddim_steps(schedule, K, sampler.eta), jnp.asarray(weights), noise[1:])
-    x, _ = jax.lax.scan(body, condition(noise[0]), steps, unroll=unroll)
-    return normalizer.unnormalize(x).at[:, 0, :S].set(cond_states)
+        step_fn, steps = ddim_step, (ddim_steps(diffusion.schedule, K, sampler.eta), jnp.asarray(weights), noise[1:])
+
+    def body(x, inputs):
+        step = step_fn(ctx, x, *inputs)
+        return step.x_next, None if record is None else record(step)
+
+    x, records = jax.lax.scan(body, ctx.condition(noise[0]), steps, unroll=unroll)
+    window = normalizer.unnormalize(x).at[:, 0, :S].set(cond_states)
+    return window if record is None else (window, records)

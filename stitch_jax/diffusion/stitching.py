@@ -18,14 +18,14 @@ termination, and for a full-length rollout its last step (767 terms at T_gen = 7
 """
 
 import math
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from stitch_jax.checks import positive_int
 from stitch_jax.diffusion.guidance import GuidanceConfig, Score
-from stitch_jax.diffusion.sampler import SamplerConfig, sample_chunk
+from stitch_jax.diffusion.sampler import SamplerConfig, SamplerStep, sample_chunk
 
 
 class Rollouts(NamedTuple):
@@ -43,12 +43,17 @@ def num_chunks(T_gen: int, horizon: int) -> int:
 
 def stitch(diffusion, init_states, key, T_gen: int, target_score: Score | None, behavior_score: Score | None,
            guidance: GuidanceConfig, is_terminal: Callable | None = None, *, sampler: SamplerConfig | None = None,
-           unroll: int = 1) -> Rollouts:
-    """Stitch `N = init_states.shape[0]` rollouts of T_gen rows from raw initial states `[N, S]`.
+           unroll: int = 1, record: Callable[[SamplerStep], Any] | None = None):
+    """Stitch `N = init_states.shape[0]` rollouts of T_gen rows from raw initial states `[N, S]` -> Rollouts.
 
     `is_terminal(obs [..., S]) -> bool [...]` on raw states, or None (never terminates). Scores, `guidance` and
     `sampler` (default DDPM) as in `sample_chunk`; `unroll` is passed to the denoising scan. Jittable and
     vmappable (T_gen static).
+
+    `record` as in `sample_chunk`: returns `(rollouts, records)` with every chunk's records stacked `[C, K, ...]`
+    (C = `num_chunks`), the chunks of ended rollouts (restarted from their initial state) included: mask them with
+    `rollouts.alive` (chunk c ≥ 1 continues a live rollout iff `alive[:, c·(T−1) − 1]`). None (default): the
+    rollouts alone, and the same program as without the argument.
     """
     S = diffusion.obs_dim
     T = diffusion.config.horizon
@@ -63,7 +68,8 @@ def stitch(diffusion, init_states, key, T_gen: int, target_score: Score | None, 
     def chunk(carry, chunk_key):
         cond, alive = carry
         window = sample_chunk(diffusion, cond, chunk_key, target_score, behavior_score, guidance, sampler=sampler,
-                              unroll=unroll)
+                              unroll=unroll, record=record)
+        window, records = (window, None) if record is None else window
         rows = window[:, :T - 1]
         if is_terminal is None:
             healthy = jnp.ones(rows.shape[:2], bool)
@@ -72,14 +78,15 @@ def stitch(diffusion, init_states, key, T_gen: int, target_score: Score | None, 
         alive_rows = jnp.logical_and(alive[:, None], jnp.cumprod(healthy, axis=1).astype(bool))
         still_alive = alive_rows[:, -1]
         next_cond = jnp.where(still_alive[:, None], window[:, T - 1, :S], init_states)
-        return (next_cond, still_alive), (rows, alive_rows)
+        return (next_cond, still_alive), (rows, alive_rows, records)
 
     n = init_states.shape[0]
     carry = (init_states, jnp.ones((n,), bool))
-    _, (rows, alive) = jax.lax.scan(chunk, carry, jax.random.split(key, num_chunks(T_gen, T)))
+    _, (rows, alive, records) = jax.lax.scan(chunk, carry, jax.random.split(key, num_chunks(T_gen, T)))
     rows = jnp.swapaxes(rows, 0, 1).reshape(n, -1, rows.shape[-1])[:, :T_gen]
     alive = jnp.swapaxes(alive, 0, 1).reshape(n, -1)[:, :T_gen]
-    return Rollouts(states=rows[..., :S], actions=rows[..., S:], alive=alive)
+    rollouts = Rollouts(states=rows[..., :S], actions=rows[..., S:], alive=alive)
+    return rollouts if record is None else (rollouts, records)
 
 
 def discounted_returns(rewards, alive, gamma, *, reference: bool = False):
