@@ -24,7 +24,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
 from stitch_jax.envs.registry import make_task  # noqa: E402
 from stitch_jax.suites.recipe import default_recipe, stream_key  # noqa: E402
-from stitch_jax.policies.ppo import train_ppo  # noqa: E402
+from stitch_jax.training.ppo import train_ppo  # noqa: E402
 
 PRESETS = {
     "default": {},

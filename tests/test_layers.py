@@ -1,8 +1,7 @@
 """Layering: every module imports, no import cycle, and no module imports one from a higher layer.
 
-The layer order is the one ARCHITECTURE.md draws (lowest first); an entry names a top-level module or package, or
-one module of a package (`policies.gaussian`), which then sits apart from its package. Imports inside functions
-count too.
+The layer order is the one ARCHITECTURE.md draws (lowest first); an entry names a top-level module or package, and
+every module of a package sits in its package's layer. Imports inside functions count too.
 """
 
 import ast
@@ -15,10 +14,10 @@ PACKAGE = pathlib.Path(__file__).resolve().parent.parent / "stitch_jax"
 LAYERS = (
     ("_lazy", "keys", "checks", "paths", "progress", "dict_config", "checkpoint", "sharding", "metrics"),
     ("data",),
-    ("policies.base", "policies.gaussian"),
-    ("envs",),
     ("diffusion",),
     ("policies",),
+    ("envs",),
+    ("training",),
     ("reward",),
     ("estimators",),
     ("suites",),
@@ -61,9 +60,8 @@ def layer(module: str) -> int:
     parts = module.split(".")
     if len(parts) == 1:
         return -1  # the package itself
-    for name in (".".join(parts[1:3]), parts[1]):
-        if name in LAYER_OF:
-            return LAYER_OF[name]
+    if parts[1] in LAYER_OF:
+        return LAYER_OF[parts[1]]
     raise AssertionError(f"{module} is in no layer of LAYERS; add it where ARCHITECTURE.md puts it")
 
 
@@ -112,6 +110,8 @@ def test_the_checkers_see_cycles_imports_and_unknown_layers():
     assert find_cycle({"a": {"b", "c"}, "b": {"c"}, "c": set()}) is None
     assert {"stitch_jax.envs.spec", "stitch_jax.envs.mjx_tasks"} <= imports_of("stitch_jax.envs.registry")
     assert layer("stitch_jax.estimators.base") > layer("stitch_jax.envs.rollout")
-    assert layer("stitch_jax.policies.gaussian") < layer("stitch_jax.envs.probe") < layer("stitch_jax.policies.ppo")
+    assert layer("stitch_jax.policies.gaussian") < layer("stitch_jax.envs.probe") < layer("stitch_jax.training.ppo")
+    assert layer("stitch_jax.diffusion.unet") < layer("stitch_jax.policies.diffusion_policy")
+    assert layer("stitch_jax.training.ppo") < layer("stitch_jax.suites.build")
     with pytest.raises(AssertionError, match="no layer"):
         layer("stitch_jax.nowhere")

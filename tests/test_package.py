@@ -10,6 +10,8 @@ PUBLIC = {
                              "denoise_mean", "train_diffusion", "GuidanceConfig", "sample_chunk", "SamplerStep",
                              "ddpm_step", "ddim_step", "stitch"],
     "stitch_jax.policies": ["GaussianPolicy", "score", "DiffusionPolicy", "fit_behavior_cloning"],
+    "stitch_jax.training": ["PPOConfig", "train_ppo", "SACConfig", "train_sac", "ReplayBuffer",
+                            "TrainingInterrupted"],
     "stitch_jax.envs": ["make_task", "TaskSpec", "rollout_returns", "make_dataset"],
     "stitch_jax.suites": ["load_suite", "build_suite", "default_recipe", "select_ladder"],
     "stitch_jax.estimators": ["StitchOPE"],

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from stitch_jax.envs import make_task, rollout_returns
-from stitch_jax.policies import GaussianPolicy, PPOConfig, train_ppo
+from stitch_jax.policies import GaussianPolicy
 from stitch_jax.policies.base import fold_input_normalization
-from stitch_jax.policies.ppo import ObsStats, _gae
+from stitch_jax.training import PPOConfig, train_ppo
+from stitch_jax.training.ppo import ObsStats, _gae
 
 SHORT = PPOConfig(total_steps=64 * 16 * 64, num_envs=16, unroll_length=64, num_epochs=8, num_minibatches=2,
                   hidden=(64, 64), value_hidden=(64, 64), learning_rate=2e-3, gamma=0.95, reward_scale=0.1,

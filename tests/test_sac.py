@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from stitch_jax.envs import make_task, rollout_returns
-from stitch_jax.policies.replay import ReplayBuffer
-from stitch_jax.policies.sac import SACConfig, _SAC, train_sac
-from stitch_jax.policies.snapshot_training import TrainingInterrupted, _init, _run_chunk
+from stitch_jax.training.replay import ReplayBuffer
+from stitch_jax.training.sac import SACConfig, _SAC, train_sac
+from stitch_jax.training.snapshot_training import TrainingInterrupted, _init, _run_chunk
 
 SHORT = SACConfig(total_steps=8 * 750, num_envs=8, gradient_steps=8, hidden=(32, 32), critic_hidden=(32, 32),
                   batch_size=64, replay_size=6000, warmup_steps=800, actor_learning_rate=1e-3,

@@ -15,8 +15,8 @@ import pytest
 
 from stitch_jax import checkpoint
 from stitch_jax.envs import rollout_returns
-from stitch_jax.policies.ppo import PPOConfig
-from stitch_jax.policies.sac import SACConfig
+from stitch_jax.training.ppo import PPOConfig
+from stitch_jax.training.sac import SACConfig
 from stitch_jax.suites import load_suite, select_ladder
 from stitch_jax.suites.build import BuildInterrupted, behavior_offset, build_suite
 from stitch_jax.suites.recipe import RECIPE_VERSION, SuiteRecipe, default_recipe

@@ -1,7 +1,7 @@
 """The one batched env unroll: N envs stepped in a `lax.scan`, with optional auto-reset at episode ends.
 
 Used by the oracle (`rollout.py`, no reset), behavior-data collection (`collect.py`, a fresh reset per step key)
-and PPO (`policies/ppo.py`, one batch of fresh states per unroll).
+and PPO (`training/ppo.py`, one batch of fresh states per unroll).
 """
 
 from typing import Any, Callable, NamedTuple

@@ -1,4 +1,4 @@
-"""Policies: Gaussian / tanh-Gaussian MLPs, diffusion policies, scores, behavior cloning, PPO, SAC."""
+"""Policies: Gaussian / tanh-Gaussian MLPs, diffusion policies, scores, behavior cloning."""
 
 from stitch_jax._lazy import lazy_namespace
 
@@ -8,6 +8,4 @@ __getattr__, __dir__ = lazy_namespace(__name__, {
     "score": "scores",
     "DiffusionPolicy": "diffusion_policy", "train_diffusion_policy": "diffusion_policy",
     "fit_behavior_cloning": "bc",
-    "PPOConfig": "ppo", "train_ppo": "ppo",
-    "SACConfig": "sac", "train_sac": "sac",
 })

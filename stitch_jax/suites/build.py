@@ -25,7 +25,7 @@ dataset statistics.
 
 Resumable: every stage keeps its state under `work_dir` (default `runs/suite-build/<task>`): the trainer's whole
 state as an orbax checkpoint in `<work_dir>/<ppo|sac>/` at least every `checkpoint_every_s` seconds (layout in
-`policies.snapshot_training`; once training is over its `state/` may be deleted), then `screen.json` and
+`training.snapshot_training`; once training is over its `state/` may be deleted), then `screen.json` and
 `oracle.json` as each stage ends, and within the oracle stage `oracle_partial.json` after every chunk of
 `oracle_chunk` candidates. `resume=True` continues from there and gives the same suite as an uninterrupted
 build (same keys, same chunks); a `deadline` (a `time.perf_counter()` value) saves and raises `BuildInterrupted`
@@ -282,9 +282,9 @@ def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = Tru
     from stitch_jax.envs.collect import make_dataset
     from stitch_jax.envs.registry import make_task
     from stitch_jax.envs.rollout import rollout_returns
-    from stitch_jax.policies.ppo import train_ppo
-    from stitch_jax.policies.sac import train_sac
-    from stitch_jax.policies.snapshot_training import TrainingInterrupted
+    from stitch_jax.training.ppo import train_ppo
+    from stitch_jax.training.sac import train_sac
+    from stitch_jax.training.snapshot_training import TrainingInterrupted
     from stitch_jax.suites.load import load_suite
 
     if stop_before is not None and stop_before not in STAGES:

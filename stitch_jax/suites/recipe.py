@@ -6,8 +6,8 @@ import dataclasses
 
 import jax
 
-from stitch_jax.policies.ppo import PPOConfig
-from stitch_jax.policies.sac import SACConfig
+from stitch_jax.training.ppo import PPOConfig
+from stitch_jax.training.sac import SACConfig
 
 RECIPE_VERSION = 1
 DEFAULT_ROOT = "experiments/suite"

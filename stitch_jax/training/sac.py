@@ -3,7 +3,7 @@
 One update is one batched env step of `num_envs` envs (stored in a ring `ReplayBuffer`) followed by
 `gradient_steps` gradient steps on minibatches drawn from the buffer (UTD ratio = gradient_steps / num_envs);
 `snapshot_every` updates run as one jitted `lax.scan` chunk, and Python only loops over chunks
-(`policies.snapshot_training`, shared with PPO: snapshots, log, orbax checkpoints with the replay buffer, resume).
+(`training.snapshot_training`, shared with PPO: snapshots, log, orbax checkpoints with the replay buffer, resume).
 For the first `warmup_steps` env steps actions are uniform in [-1, 1]^A and no gradient step is taken.
 
 The actor is a `GaussianPolicy` with `squash="tanh"` on raw observations, so snapshots are plain GaussianPolicy
@@ -28,8 +28,8 @@ import optax
 from stitch_jax.checks import check_float, positive_int
 from stitch_jax.envs.acting import unroll
 from stitch_jax.policies.gaussian import ACTIVATIONS, gaussian_log_density
-from stitch_jax.policies.replay import ReplayBuffer
-from stitch_jax.policies.snapshot_training import ScalarMLP, Trainer, TrainerConfig, train_in_chunks
+from stitch_jax.training.replay import ReplayBuffer
+from stitch_jax.training.snapshot_training import ScalarMLP, Trainer, TrainerConfig, train_in_chunks
 from stitch_jax.progress import ProgressArg
 
 
@@ -244,7 +244,7 @@ def train_sac(task, config: SACConfig, key, snapshot_every: int | None = None, p
 
     Snapshots (every `snapshot_every` updates = batched env steps), time and update caps, checkpoints (the whole
     state, replay buffer included), resume and `deadline` (raising `TrainingInterrupted`) as in
-    `policies.snapshot_training.train_in_chunks`.
+    `training.snapshot_training.train_in_chunks`.
 
     Returns `(params, snapshots, log)`: final GaussianPolicy params (raw obs), snapshots stacked `[K, ...]`
     (snapshot 0 = the initial policy, `snapshots[-1]` = `params`), and a `TrainingLog` of `[K]` arrays.

@@ -1,7 +1,7 @@
 """The resumable training loop shared by PPO and SAC: jitted chunks of updates, a policy snapshot after each; and
 the pieces their configs and networks share (`TrainerConfig`, `ScalarMLP`).
 
-A trainer (`policies.ppo._PPO`, `policies.sac._SAC`) is a `Trainer`: the pure pieces of one run, equal and hashed by
+A trainer (`training.ppo._PPO`, `training.sac._SAC`) is a `Trainer`: the pure pieces of one run, equal and hashed by
 (class, task, config), so that its compiled programs are reused by every run of the same task and config in a
 process (e.g. a resume after an interruption).
 

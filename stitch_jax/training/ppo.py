@@ -2,7 +2,7 @@
 
 purejaxrl style: the whole update (vectorised rollout of `num_envs` envs × `unroll_length` steps, GAE, epochs of
 shuffled minibatches) is one pure function; `snapshot_every` updates run as one jitted `lax.scan` chunk, and
-Python only loops over chunks (`policies.snapshot_training`, shared with SAC; `progress`: a tqdm bar of env
+Python only loops over chunks (`training.snapshot_training`, shared with SAC; `progress`: a tqdm bar of env
 steps/s, mean episode return and ETA, or a `stitch_jax.progress` callback) and records a policy snapshot after each.
 
 The actor is a `GaussianPolicy` with `squash="tanh"`: pre-squash samples u ~ N(μ(s), σ(s)²) are stored and the
@@ -30,7 +30,7 @@ from stitch_jax.checks import check_float, positive_int
 from stitch_jax.envs.acting import unroll
 from stitch_jax.policies.base import fold_input_normalization
 from stitch_jax.policies.gaussian import ACTIVATIONS, gaussian_entropy, gaussian_log_density
-from stitch_jax.policies.snapshot_training import ScalarMLP, Trainer, TrainerConfig, train_in_chunks
+from stitch_jax.training.snapshot_training import ScalarMLP, Trainer, TrainerConfig, train_in_chunks
 from stitch_jax.progress import ProgressArg
 
 OBS_STD_MIN = 1e-2
@@ -299,7 +299,7 @@ def train_ppo(task, config: PPOConfig, key, snapshot_every: int | None = None, p
     """Train a tanh-Gaussian actor on `task` with PPO.
 
     Snapshots, time and update caps, checkpoints, resume and `deadline` (raising `TrainingInterrupted`) as in
-    `policies.snapshot_training.train_in_chunks`; `max_updates` replays a time-capped run exactly (the
+    `training.snapshot_training.train_in_chunks`; `max_updates` replays a time-capped run exactly (the
     learning-rate schedule always spans `config.num_updates`).
 
     Returns `(params, snapshots, log)`: final GaussianPolicy params (raw obs), snapshots stacked `[K, ...]`
