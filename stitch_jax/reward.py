@@ -5,8 +5,14 @@ split) on normalised `concat(s, a)` with a z-scored reward target, keeps every m
 epoch on a held-out validation split and stops once no member has improved for `patience` epochs. Prediction is
 the ensemble mean in raw reward units. Unlike the reference (one member, a 50% bootstrap, 1000 fixed Adam steps
 on raw inputs, no validation), inputs are normalised and training is early-stopped.
+
+`RewardModel.fit_reference` trains the original STITCH-OPE code's reward model instead
+(`opelab/core/data.py` `train_reward_estimator`, `opelab/core/reward.py` `RewardEnsembleEstimator`): one 64-64 ReLU
+MLP on raw `concat(s, a)` with a raw reward target, fitted on a resample with replacement of half the rows, by a
+fixed number of Adam steps (1000, lr 1e-3) on minibatches of 32 drawn with replacement; no validation split.
 """
 
+import functools
 from typing import Any, Callable, NamedTuple
 
 import flax.linen as nn
@@ -60,6 +66,25 @@ def _check_batch(obs, act, obs_dim: int | None, act_dim: int | None, who: str):
         if not np.isfinite(concrete).all():
             raise ValueError(f"{who}.predict: {name} contains a non-finite value (NaN/inf)")
     return obs, act, obs.shape[:-1]
+
+
+@functools.partial(jax.jit, static_argnames=("hidden", "learning_rate", "batch_size"))
+def _reference_steps(key_init, x, r, rows, keys, *, hidden, learning_rate, batch_size):
+    """`RewardModel.fit_reference`'s training: the MLP initialised from `key_init`, then one Adam step per key on
+    `batch_size` of `rows` (drawn with replacement) of raw inputs `x [n, D]` and rewards `r [n]` -> (params,
+    per-step MSE [steps])."""
+    mlp, optimizer = _MLP(hidden), optax.adam(learning_rate)
+    params = mlp.init(key_init, x[:1])
+
+    def step(carry, k):
+        p, o = carry
+        batch = rows[jax.random.randint(k, (batch_size,), 0, rows.shape[0])]
+        value, grad = jax.value_and_grad(lambda q: jnp.mean((mlp.apply(q, x[batch]) - r[batch]) ** 2))(p)
+        updates, o = optimizer.update(grad, o, p)
+        return (optax.apply_updates(p, updates), o), value
+
+    (params, _), values = jax.lax.scan(step, (params, optimizer.init(params)), keys)
+    return params, values
 
 
 @flax.struct.dataclass
@@ -203,6 +228,61 @@ class RewardModel:
         model = cls(params=best_params, normalizer=normalizer, reward_mean=reward_mean, reward_std=reward_std,
                     obs_dim=transitions.obs_dim, act_dim=transitions.act_dim, hidden=hidden)
         return model, FitHistory(np.stack(train_hist), np.stack(val_hist), best_epoch)
+
+
+    @classmethod
+    def fit_reference(cls, transitions: Transitions, key, **kwargs) -> "RewardModel":
+        """The original code's reward model (see the module doc and `fit_reference_with_history`)."""
+        return cls.fit_reference_with_history(transitions, key, **kwargs)[0]
+
+    @classmethod
+    def fit_reference_with_history(cls, transitions: Transitions, key, *, hidden: tuple[int, ...] = (64, 64),
+                                   learning_rate: float = 1e-3, batch_size: int = 32, steps: int = 1000,
+                                   subsample_fraction: float = 0.5) -> tuple["RewardModel", np.ndarray]:
+        """One MLP on raw inputs, as the original code trains it -> `(model, per-step training MSE [steps])`.
+
+        The rows are those of the episodes that end in a terminal or timeout flag (the original splits the D4RL
+        data into episodes at those flags and drops an unflagged tail). `int(subsample_fraction · n)` of them are
+        drawn with replacement; each of the `steps` Adam steps takes `batch_size` of those, drawn with replacement,
+        and minimises the MSE of the raw reward. The model is a one-member `RewardModel` with an identity
+        normalizer and reward scale, so `predict` applies the MLP to the raw `concat(s, a)`. The steps run as one
+        jitted `lax.scan`.
+        """
+        if not isinstance(transitions, Transitions):
+            raise TypeError(f"RewardModel.fit_reference needs a Transitions, got {type(transitions).__name__}")
+        for name, value in (("batch_size", batch_size), ("steps", steps)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"RewardModel.fit_reference: {name} must be a positive int, got {value!r}")
+        if not 0.0 < subsample_fraction <= 1.0:
+            raise ValueError(f"RewardModel.fit_reference: subsample_fraction must lie in (0, 1], got "
+                             f"{subsample_fraction!r}")
+        flagged = np.flatnonzero(transitions.terminals | transitions.timeouts)
+        if flagged.size == 0:
+            raise ValueError("RewardModel.fit_reference: no transition has a terminal or timeout flag, so there is no "
+                             "complete episode to train on (the original keeps only those)")
+        n = int(flagged[-1]) + 1
+        n_sample = int(subsample_fraction * n)
+        if n_sample < 1:
+            raise ValueError(f"RewardModel.fit_reference: {n} rows are too few for a subsample of "
+                             f"{subsample_fraction}")
+        hidden = tuple(int(h) for h in hidden)
+        x = jnp.asarray(np.concatenate([transitions.observations[:n], transitions.actions[:n]], axis=1))
+        r = jnp.asarray(transitions.rewards[:n])
+        key_rows, key_init, key_train = jax.random.split(key, 3)
+        rows = jax.random.randint(key_rows, (n_sample,), 0, n)
+        params, losses = _reference_steps(key_init, x, r, rows, jax.random.split(key_train, int(steps)),
+                                          hidden=hidden, learning_rate=float(learning_rate),
+                                          batch_size=int(batch_size))
+        losses = np.asarray(losses)
+        if not np.isfinite(losses).all():
+            raise ValueError(f"reference reward model training diverged at step {int(np.argmax(~np.isfinite(losses)))}"
+                             f" (try a smaller learning_rate)")
+        dim = transitions.obs_dim + transitions.act_dim
+        model = cls(params=jax.tree_util.tree_map(lambda leaf: leaf[None], params),
+                    normalizer=Normalizer(mean=jnp.zeros(dim, jnp.float32), std=jnp.ones(dim, jnp.float32)),
+                    reward_mean=jnp.zeros((), jnp.float32), reward_std=jnp.ones((), jnp.float32),
+                    obs_dim=transitions.obs_dim, act_dim=transitions.act_dim, hidden=hidden)
+        return model, losses
 
 
 @flax.struct.dataclass

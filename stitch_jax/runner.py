@@ -35,7 +35,10 @@ false: see above), description. Fit keywords are JSON, converted for every estim
 `diffusion` as a path to a DiffusionConfig JSON (trained here, resumable; `diffusion_overrides` replaces fields)
 or to a trained run directory (loaded), or the name of an estimator earlier in the run whose denoiser is reused
 (e.g. DWM on STITCH's window model: `"diffusion": "stitch"`, jobs 1 only); `guidance` as a dict of GuidanceConfig
-fields and `sampler` as a dict of SamplerConfig fields (e.g. `{"method": "ddim", "steps": 8}`).
+fields and `sampler` as a dict of SamplerConfig fields (e.g. `{"method": "ddim", "steps": 8}`). `preset` (e.g.
+`"original"`, `stitch_jax.estimators.stitch_preset`) is passed on to the estimator's fit, and its DiffusionConfig
+fields are set in a denoiser trained here from a config path; a field that the config file, `diffusion_overrides`,
+`guidance` or `sampler` names with another value than the preset's is a ValueError.
 
 Keys: one run seed (it does not change the dataset: `dataset_seed` does); estimator `name` uses
 `fold_in(PRNGKey(seed), crc32(name))`, split by purpose (fit, estimate, denoiser, figures) with `fold_in`, so its
@@ -300,10 +303,11 @@ def estimator_key(seed: int, name: str, purpose: str):
     return jax.random.fold_in(base, PURPOSE[purpose])
 
 
-def _denoiser(spec, overrides, data, key, work_dir: pathlib.Path, progress: bool) -> tuple:
+def _denoiser(spec, overrides, data, key, work_dir: pathlib.Path, progress: bool, preset=None) -> tuple:
     """A TrainedDiffusion from a DiffusionConfig JSON path (trained in `work_dir`, resuming its checkpoint, or the
     model exported there by `stitch_jax export-denoiser` once fully trained) or a trained run directory; returns
-    (model, {"train_s", "resumed_from_step"})."""
+    (model, {"train_s", "resumed_from_step"}). `preset` (a StitchPreset or None): its diffusion fields are set in
+    the config read from the path (one the file or `overrides` sets otherwise is a ValueError)."""
     from stitch_jax import checkpoint
     from stitch_jax.diffusion.config import DiffusionConfig
     from stitch_jax.diffusion.train import (MODEL_DIR, latest_checkpoint, load_exported_diffusion,
@@ -320,6 +324,9 @@ def _denoiser(spec, overrides, data, key, work_dir: pathlib.Path, progress: bool
     raw.pop("task", None)
     raw.pop("data", None)
     raw.update(overrides or {})
+    if preset is not None:
+        preset.check("diffusion", raw, f"{spec} (with diffusion_overrides): ")
+        raw.update(preset.diffusion)
     config = DiffusionConfig.from_dict(raw)
     latest = latest_checkpoint(work_dir)
     if latest is None:
@@ -334,11 +341,17 @@ def _denoiser(spec, overrides, data, key, work_dir: pathlib.Path, progress: bool
 
 def fit_keywords(name: str, settings: dict, data, seed: int, work_dir: pathlib.Path, progress: bool) -> tuple:
     """`settings` (JSON fit keywords) with `diffusion` / `guidance` / `sampler` turned into objects; returns
-    (kwargs, info)."""
+    (kwargs, info). A `preset` stays a name for the fit, after its conflicts with the JSON are checked."""
     from stitch_jax.diffusion.guidance import GuidanceConfig
     from stitch_jax.diffusion.sampler import SamplerConfig
+    from stitch_jax.estimators.stitch_preset import get_preset
 
     kwargs, info = dict(settings), {}
+    preset = None if kwargs.get("preset") is None else get_preset(kwargs["preset"])
+    if preset is not None:
+        for section in ("guidance", "sampler"):
+            if isinstance(kwargs.get(section), dict):
+                preset.check(section, kwargs[section], f"fit.{name}.{section}.")
     overrides = kwargs.pop("diffusion_overrides", None)
     spec = kwargs.get("diffusion")
     if isinstance(spec, str) and spec in ESTIMATOR_NAMES:
@@ -354,7 +367,7 @@ def fit_keywords(name: str, settings: dict, data, seed: int, work_dir: pathlib.P
     if isinstance(kwargs.get("diffusion"), str):
         kwargs["diffusion"], info["denoiser"] = _denoiser(kwargs["diffusion"], overrides, data,
                                                           estimator_key(seed, name, "denoiser"),
-                                                          work_dir / "denoiser", progress)
+                                                          work_dir / "denoiser", progress, preset)
     elif overrides:
         raise ValueError(f"fit.{name}.diffusion_overrides needs fit.{name}.diffusion to be a config path")
     if isinstance(kwargs.get("guidance"), dict):

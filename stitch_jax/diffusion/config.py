@@ -7,6 +7,7 @@ dim_mults (1, 2, 4, 8), Adam 3e-4 on the reference's half-cosine schedule, batch
 import dataclasses
 
 from stitch_jax.checks import check_float, check_int
+from stitch_jax.data.windows import WINDOW_RULES
 from stitch_jax.dict_config import DictConfig
 from stitch_jax.diffusion.unet import CONV_IMPLS, validate_unet_args
 
@@ -28,7 +29,9 @@ class DiffusionConfig(DictConfig):
     batch_size, steps, ema_decay (0 = no EMA), seed; window_stride: stride between training windows;
     terminal_padding: episodes that end in a terminal get T − 1 absorbing rows (the terminal state, zero actions)
     so that windows run into the fall and the model learns to generate terminal states (False: the windows lie
-    inside the logged rows, today's behaviour; `stitch_jax.data.windows.pad_terminal_episodes`).
+    inside the logged rows, today's behaviour; `stitch_jax.data.windows.pad_terminal_episodes`);
+    windows: which windows are drawn, "episode" (every window inside one episode, the default) or "reference" (the
+    original trainer's rule: windows holding a terminal or timeout flag are dropped; `stitch_jax.data.windows`).
     Execution only: block_steps (steps per jitted scan between progress updates), checkpoint_every (steps; 0 =
     only at the end), scan_unroll (lax.scan unroll), conv ("einsum" or "lax" convolutions).
     """
@@ -50,6 +53,7 @@ class DiffusionConfig(DictConfig):
     seed: int = 0
     window_stride: int = 1
     terminal_padding: bool = False
+    windows: str = "episode"
     block_steps: int = 1000
     checkpoint_every: int = 10_000
     scan_unroll: int = 1
@@ -76,6 +80,11 @@ class DiffusionConfig(DictConfig):
             raise ValueError(f"DiffusionConfig.ema_decay must be in [0, 1), got {self.ema_decay!r}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"DiffusionConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        if self.windows not in WINDOW_RULES:
+            raise ValueError(f"DiffusionConfig.windows must be one of {WINDOW_RULES}, got {self.windows!r}")
+        if self.windows == "reference" and self.terminal_padding:
+            raise ValueError("DiffusionConfig: terminal_padding runs windows into the fall, which windows='reference' "
+                             "drops; use one or the other")
         if self.conv not in CONV_IMPLS:
             raise ValueError(f"DiffusionConfig.conv must be one of {CONV_IMPLS}, got {self.conv!r}")
         if self.horizon < 2:

@@ -26,6 +26,7 @@ formed, and in DDIM ε̂ is recomputed from the clipped x̂₀. It is the DDPM s
 of the logged states, so an out-of-range window cannot condition the next chunk and compound.
 """
 
+import contextlib
 import math
 
 import jax
@@ -41,6 +42,7 @@ from stitch_jax.diffusion.unet import COMPUTE_DTYPES
 from stitch_jax.dict_config import DictConfig
 
 METHODS = ("ddpm", "ddim")
+MATMUL_PRECISIONS = ("default", "highest")
 
 
 @struct.dataclass
@@ -54,6 +56,10 @@ class SamplerConfig(DictConfig):
     (traced, raw units `[2, S+A]`: row 0 the lower, row 1 the upper bound per column; see the module doc).
     matmul_dtype (static): the operand type of the denoiser's matmuls while sampling ("float32", the default, or
     "bfloat16": bfloat16 operands, float32 accumulation; issue #13). The parameters stay float32.
+    matmul_precision (static): the precision of every float32 matmul and convolution of the chunk (the denoiser's
+    and the scores'): "default" (XLA's default, which on recent NVIDIA GPUs may run float32 products as TF32) or
+    "highest" (full float32, `jax.default_matmul_precision("highest")` around the chunk; with matmul_dtype
+    "float32" only). On a CPU both give the same numbers.
     """
 
     method: str = struct.field(pytree_node=False, default="ddpm")
@@ -62,6 +68,7 @@ class SamplerConfig(DictConfig):
     clip_denoised: bool = struct.field(pytree_node=False, default=False)
     x0_bounds: jnp.ndarray | None = None
     matmul_dtype: str = struct.field(pytree_node=False, default="float32")
+    matmul_precision: str = struct.field(pytree_node=False, default="default")
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -82,6 +89,12 @@ class SamplerConfig(DictConfig):
 
         if self.matmul_dtype not in COMPUTE_DTYPES:
             raise ValueError(f"SamplerConfig.matmul_dtype must be one of {COMPUTE_DTYPES}, got {self.matmul_dtype!r}")
+        if self.matmul_precision not in MATMUL_PRECISIONS:
+            raise ValueError(f"SamplerConfig.matmul_precision must be one of {MATMUL_PRECISIONS}, got "
+                             f"{self.matmul_precision!r}")
+        if self.matmul_precision == "highest" and self.matmul_dtype != "float32":
+            raise ValueError(f"SamplerConfig.matmul_precision='highest' is full float32, which contradicts "
+                             f"matmul_dtype={self.matmul_dtype!r}")
         if not isinstance(self.clip_denoised, bool):
             raise TypeError(f"SamplerConfig.clip_denoised must be a bool, got {self.clip_denoised!r}")
         if self.x0_bounds is not None and isinstance(self.x0_bounds, (np.ndarray, list, tuple)):  # not when traced
@@ -229,5 +242,8 @@ def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score |
     else:
         weights = span_weights(ddim_timesteps(D, K), D, guidance.adaptive)[::-1].copy()
         body, steps = ddim_step, (ddim_steps(schedule, K, sampler.eta), jnp.asarray(weights), noise[1:])
-    x, _ = jax.lax.scan(body, condition(noise[0]), steps, unroll=unroll)
+    with contextlib.ExitStack() as precision:
+        if sampler.matmul_precision == "highest":
+            precision.enter_context(jax.default_matmul_precision("highest"))
+        x, _ = jax.lax.scan(body, condition(noise[0]), steps, unroll=unroll)
     return normalizer.unnormalize(x).at[:, 0, :S].set(cond_states)

@@ -188,8 +188,9 @@ def _save(run_dir, state: DiffusionTrainState, normalizer: Normalizer, config, o
 
 
 def _check_compatible(path, meta: dict, config: DiffusionConfig, obs_dim: int, act_dim: int) -> None:
-    stored = meta.get("diffusion", {})
     given = config.to_dict()
+    # a field the checkpoint does not record is newer than it: the checkpoint was trained with its default
+    stored = {**DiffusionConfig().to_dict(), **meta.get("diffusion", {})}
     diffs = [f"{k}: checkpoint {stored.get(k)!r} vs config {given[k]!r}" for k in given
              if k not in EXECUTION_FIELDS and stored.get(k) != given[k]]
     if diffs:
@@ -249,7 +250,8 @@ def train_diffusion(config: DiffusionConfig, transitions: Transitions, key, *, r
     check_divisible(config.batch_size, mesh, "DiffusionConfig.batch_size")
     obs_dim, act_dim = transitions.obs_dim, transitions.act_dim
     normalizer = Normalizer.for_transitions(transitions)
-    rows, starts = training_windows(transitions, config.horizon, config.window_stride, config.terminal_padding)
+    rows, starts = training_windows(transitions, config.horizon, config.window_stride, config.terminal_padding,
+                                    config.windows)
     latest = latest_checkpoint(run_dir) if run_dir is not None else None
     if latest is not None:
         if not resume:

@@ -13,6 +13,15 @@ place of the rootz joint value) and `obs[1]` = torso angle `q[2]`. Termination (
 - walker2d: unhealthy unless `0.8 < z < 2.0` and `-1 < q[2] < 1` (NaN compares false: unhealthy).
 - halfcheetah: never terminates.
 
+The original STITCH-OPE code tests generated states with its own predicates
+(`opelab/examples/d4rl/main_full.py`, `get_environment_specific_functions`), `MJXTask.reference_is_terminal`:
+
+- hopper: terminated unless all finite, every |s[2:]| < 100, height s[0] > 0.7 and |angle s[1]| < 0.2 (the
+  |s[2:]| < 100 clause is the one ours lacks: `hopper_reference_is_terminal`);
+- walker2d: terminated unless all finite, 0.8 < s[0] < 2.0 and |s[1]| < 1.0 (ours does not test the entries
+  s[2:] for finiteness: `walker2d_reference_is_terminal`);
+- halfcheetah: never, as ours.
+
 Actions in [-1, 1]^A are passed to brax unchanged (MJX clamps ctrl to the actuators' ctrlrange; the control
 cost uses the raw action). The reward depends on the x-displacement over the step, which the observation does
 not contain, so `true_reward` is None. Horizon 768, gamma 0.99, dataset episodes of at most 1000 steps.
@@ -61,6 +70,22 @@ def walker2d_is_terminal(obs):
     return any_clause(walker2d_termination_clauses(obs))
 
 
+def hopper_reference_is_terminal(obs):
+    """The original code's hopper test, `obs [..., 11]` -> bool `[...]`: NOT(all finite, all |s[2:]| < 100,
+    height > 0.7, |angle| < 0.2)."""
+    healthy = (jnp.all(jnp.isfinite(obs), axis=-1) & jnp.all(jnp.abs(obs[..., 2:]) < 100.0, axis=-1)
+               & (obs[..., 0] > 0.7) & (jnp.abs(obs[..., 1]) < 0.2))
+    return ~healthy
+
+
+def walker2d_reference_is_terminal(obs):
+    """The original code's walker2d test, `obs [..., 17]` -> bool `[...]`: NOT(all finite, 0.8 < height < 2.0,
+    |angle| < 1.0)."""
+    healthy = (jnp.all(jnp.isfinite(obs), axis=-1) & (obs[..., 0] > 0.8) & (obs[..., 0] < 2.0)
+               & (jnp.abs(obs[..., 1]) < 1.0))
+    return ~healthy
+
+
 def halfcheetah_is_terminal(obs):
     """Halfcheetah never terminates: False for every `obs [..., 17]`."""
     return jnp.zeros(jnp.shape(obs)[:-1], bool)
@@ -70,12 +95,14 @@ def halfcheetah_is_terminal(obs):
 class MJXTask:
     """One table entry: brax environment `brax_name` built with `brax_kwargs` on backend 'mjx', its termination
     predicate on observations (and, for diagnostics, its named clauses: `is_terminal` is their OR; None for a task
-    that never terminates), evaluation `horizon`, discount `gamma` and dataset episode limit."""
+    that never terminates), the original STITCH-OPE code's predicate `reference_is_terminal` (None: the same as
+    `is_terminal`), evaluation `horizon`, discount `gamma` and dataset episode limit."""
 
     brax_name: str
     is_terminal: Callable
     brax_kwargs: tuple = ()
     termination_clauses: Callable | None = None
+    reference_is_terminal: Callable | None = None
     horizon: int = 768
     gamma: float = 0.99
     max_episode_steps: int = 1000
@@ -84,8 +111,10 @@ class MJXTask:
 MJX_TASKS = {
     "hopper": MJXTask("hopper", hopper_is_terminal,
                       brax_kwargs=(("healthy_state_range", (-float("inf"), float("inf"))),),
-                      termination_clauses=hopper_termination_clauses),
-    "walker2d": MJXTask("walker2d", walker2d_is_terminal, termination_clauses=walker2d_termination_clauses),
+                      termination_clauses=hopper_termination_clauses,
+                      reference_is_terminal=hopper_reference_is_terminal),
+    "walker2d": MJXTask("walker2d", walker2d_is_terminal, termination_clauses=walker2d_termination_clauses,
+                        reference_is_terminal=walker2d_reference_is_terminal),
     "halfcheetah": MJXTask("halfcheetah", halfcheetah_is_terminal),
 }
 

@@ -3,7 +3,7 @@
 from stitch_jax._lazy import lazy_namespace
 
 __getattr__, __dir__ = lazy_namespace(__name__, {
-    "StitchOPE": "stitch",
+    "StitchOPE": "stitch", "StitchPreset": "stitch_preset", "PRESETS": "stitch_preset",
     "Naive": "naive",
     "PDIS": "importance", "WPDIS": "importance",
     "FQE": "fqe",

@@ -15,7 +15,11 @@ instance (`stitch_jax.estimators.base.BatchedEstimator`). Trial k uses `fold_in(
 Assumptions: the behavior policy is known (or behavior-cloned by `fit`) and only its score is used; target
 policies need a score (`stitch_jax.policies.score` mode "autodiff" needs a density, "reference" only a mean
 action, "diffusion" a DiffusionPolicy); the reward is learned from the dataset unless a true reward is given;
-termination uses the task's predicate on generated raw states (none without a task or `is_terminal`).
+termination uses the task's predicate on generated raw states (none without a task or `is_terminal`), or with
+`termination="reference"` the original code's (`stitch_jax.envs.registry.reference_is_terminal`).
+
+`StitchOPE.fit(..., preset="original")` sets every switch that reproduces the original code's numerics
+(`stitch_jax.estimators.stitch_preset`).
 """
 
 from typing import Callable
@@ -25,10 +29,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from stitch_jax.data.normalize import Normalizer
+from stitch_jax.diffusion.config import DiffusionConfig
 from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.sampler import SamplerConfig
 from stitch_jax.diffusion.stitching import Rollouts, discounted_returns, stitch
+from stitch_jax.envs.registry import TERMINATIONS, reference_is_terminal
 from stitch_jax.estimators.base import BatchedEstimator
+from stitch_jax.estimators.stitch_preset import get_preset
 from stitch_jax.estimators.synthetic import as_reward, load_or_train_diffusion
 from stitch_jax.keys import as_prng_key
 from stitch_jax.policies.scores import MODES, score
@@ -62,6 +69,8 @@ class StitchOPE(BatchedEstimator):
     action − a) or "diffusion", for the target; behavior_score_mode defaults to the same. task: a TaskSpec
     (initial states from `task.reset`, termination from `task.is_terminal`). init_states `[M, S]`: the pool of
     initial states used when there is no task (e.g. dataset episode starts). is_terminal overrides the task's.
+    termination: "task" (the task's `is_terminal`, default) or "reference" (the original code's predicate for the
+    task, `reference_is_terminal`; needs a task and no `is_terminal`).
     returns: "full" (count the transition into termination) or "reference". sampler: SamplerConfig (default
     DDPM over all D steps; `SamplerConfig(method="ddim", steps=K, eta=0.0)` for K denoiser calls per chunk, the
     guidance rescaled to the step size as `stitch_jax.diffusion.guidance` says; `clip_denoised=True` clips x̂₀ to
@@ -82,7 +91,7 @@ class StitchOPE(BatchedEstimator):
                  T_gen: int | None = None, n_samples: int = 50, gamma: float | None = None,
                  score_mode: str = "autodiff", behavior_score_mode: str | None = None, task=None,
                  init_states=None, is_terminal: Callable | None = None, returns: str = "full",
-                 sampler: SamplerConfig | None = None, unroll: int = 1):
+                 sampler: SamplerConfig | None = None, unroll: int = 1, termination: str = "task"):
         S, A = diffusion.obs_dim, diffusion.act_dim
         self.guidance = GuidanceConfig.d4rl() if guidance is None else guidance
         if not isinstance(self.guidance, GuidanceConfig):
@@ -106,6 +115,12 @@ class StitchOPE(BatchedEstimator):
                 raise ValueError(f"unknown score mode {mode!r}; expected one of {MODES}")
         if returns not in RETURNS:
             raise ValueError(f"returns must be one of {RETURNS}, got {returns!r}")
+        if termination not in TERMINATIONS:
+            raise ValueError(f"termination must be one of {TERMINATIONS}, got {termination!r}")
+        if termination == "reference" and (task is None or is_terminal is not None):
+            raise ValueError("termination='reference' is the original code's predicate for the task: it needs a task "
+                             "and no is_terminal" + ("" if task is None else f" (is_terminal was given for task "
+                                                                           f"{task.name!r})"))
         if task is not None and (task.obs_dim, task.act_dim) != (S, A):
             raise ValueError(f"task {task.name!r} has obs_dim/act_dim {(task.obs_dim, task.act_dim)}, the diffusion "
                              f"model {(S, A)}")
@@ -136,32 +151,54 @@ class StitchOPE(BatchedEstimator):
         self.score_mode, self.behavior_score_mode = score_mode, behavior_score_mode
         self.task, self.returns, self.unroll = task, returns, int(unroll)
         self.init_states = None if init_states is None else jnp.asarray(init_states)
-        self.is_terminal = is_terminal if is_terminal is not None else (task.is_terminal if task else None)
+        self.termination = termination
+        if termination == "reference":
+            self.is_terminal = reference_is_terminal(task.name)
+        else:
+            self.is_terminal = is_terminal if is_terminal is not None else (task.is_terminal if task else None)
 
     # ------------------------------------------------------------------ construction from data
     @classmethod
     def fit(cls, transitions, target_policy, key, *, diffusion, reward=None, behavior=None, task=None,
             guidance: GuidanceConfig | None = None, progress: bool = True, reward_kwargs: dict | None = None,
-            bc_kwargs: dict | None = None, **kwargs) -> "StitchOPE":
+            bc_kwargs: dict | None = None, preset=None, **kwargs) -> "StitchOPE":
         """Fit what is missing from `transitions` and build the estimator.
 
         diffusion: a TrainedDiffusion, a run directory (latest checkpoint, `load_trained_diffusion`) or a
-        DiffusionConfig (trained here with `train_diffusion`). reward: None (fit a RewardModel), "true"
-        (the task's `true_reward`), or a reward object / function. behavior: `(policy, params)` or None
+        DiffusionConfig (trained here with `train_diffusion`). reward: None (fit a RewardModel), "reference" (the
+        original code's reward model, `RewardModel.fit_reference`), "true" (the task's `true_reward`), or a reward
+        object / function; `reward_kwargs` go to the fit. behavior: `(policy, params)` or None
         (behavior cloning with `fit_behavior_cloning`, only when negative guidance needs it). Without a task,
-        initial states are the dataset's episode-start observations. Other keywords go to `StitchOPE(...)`.
+        initial states are the dataset's episode-start observations. preset: None, or a preset's name ("original")
+        or StitchPreset, whose keywords and config fields are set (conflicting explicit ones are a ValueError;
+        `stitch_jax.estimators.stitch_preset`). Other keywords go to `StitchOPE(...)`.
         """
+        guidance = GuidanceConfig.d4rl() if guidance is None else guidance
+        if preset is not None:
+            preset = get_preset(preset)
+            kwargs = preset.merge_keywords({"reward": reward, **kwargs})
+            reward = kwargs.pop("reward")
+            guidance = preset.apply("guidance", guidance)
+            kwargs["sampler"] = preset.apply("sampler", kwargs.get("sampler") or SamplerConfig())
+            if isinstance(diffusion, DiffusionConfig):
+                diffusion = preset.apply("diffusion", diffusion)
         k_diff, k_reward, k_bc = jax.random.split(as_prng_key(key), 3)
         diffusion = load_or_train_diffusion(diffusion, transitions, k_diff, progress=progress, who="StitchOPE")
+        if preset is not None:
+            preset.check_denoiser(diffusion)
         if reward is None:
             from stitch_jax.reward import RewardModel
 
             reward = RewardModel.fit(transitions, k_reward, progress=progress, **(reward_kwargs or {}))
+        elif isinstance(reward, str) and reward == "reference":
+            from stitch_jax.reward import RewardModel
+
+            reward = RewardModel.fit_reference(transitions, k_reward, **(reward_kwargs or {}))
         elif isinstance(reward, str):
             if reward != "true" or task is None or task.true_reward is None:
-                raise ValueError(f"reward={reward!r}: only 'true' is known, and it needs a task with a true_reward")
+                raise ValueError(f"reward={reward!r}: only 'reference' and 'true' are known, and 'true' needs a task "
+                                 f"with a true_reward")
             reward = task.true_reward
-        guidance = GuidanceConfig.d4rl() if guidance is None else guidance
         if behavior is None and guidance.use_neg_grad:
             from stitch_jax.policies.bc import fit_behavior_cloning
 
