@@ -194,8 +194,9 @@ def ours(diffusion, cond_raw, noise, guidance, sampler):
     return np.asarray(_sample(diffusion, jnp.asarray(cond_raw, jnp.float32), noise, guidance, sampler), np.float64)
 
 
-@pytest.mark.parametrize("guidance", [GuidanceConfig.d4rl(), GuidanceConfig.acrobot(ratio=0.7, action_scale=0.3)],
-                         ids=["d4rl-clamp", "unit-rows"])
+@pytest.mark.parametrize("guidance", [GuidanceConfig.d4rl(),
+                                      GuidanceConfig.acrobot(ratio=0.7, action_scale=0.3, k_guide=2)],
+                         ids=["d4rl-clamp", "unit-rows-twice"])
 def test_guided_chunk_matches_the_original_default_sample_fn(guidance):
     """The preset's guided DDPM chunk equals the NumPy transcription of the original to float32 rounding, with a
     fixed denoiser and fixed noise (D = 6 steps, the last one t = 0 without noise); with the first row's score
@@ -496,6 +497,10 @@ def test_the_eval_config_key_reaches_the_fit_and_the_denoiser_trained_by_the_run
     assert kwargs["guidance"].action_scale == 0.2 and kwargs["sampler"] == SamplerConfig()
     kwargs, _ = runner.fit_keywords("stitch", {"diffusion": str(config_file)}, None, 0, tmp_path / "plain", False)
     assert trained[1].windows == "episode" and "preset" not in kwargs
+    hopper = runner.load_config("experiments/configs/eval/hopper_original.json")["fit"]["stitch"]
+    kwargs, _ = runner.fit_keywords("stitch", hopper, None, 0, tmp_path / "hopper", False)
+    assert kwargs["preset"] == "original" and trained[2].windows == "reference" and trained[2].steps == 60000
+    assert kwargs["guidance"] == GuidanceConfig.d4rl() and "sampler" not in kwargs and "reward" not in kwargs
     for bad, match in [({"sampler": {"clip_denoised": True}}, r"fit.stitch.sampler.clip_denoised=False"),
                        ({"guidance": {"condition_first": True}}, r"fit.stitch.guidance.condition_first=False"),
                        ({"diffusion_overrides": {"windows": "episode"}}, r"denoiser.json \(with diffusion_overrides"
