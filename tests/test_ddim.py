@@ -172,7 +172,7 @@ def test_sampler_config_checks_and_round_trip():
     config = SamplerConfig(method="ddim", steps=8, eta=0.5)
     assert SamplerConfig.from_dict(config.to_dict()) == config
     assert config.to_dict() == {"method": "ddim", "steps": 8, "eta": 0.5, "clip_denoised": False, "x0_bounds": None,
-                                "matmul_dtype": "float32"}
+                                "matmul_dtype": "float32", "matmul_precision": "default"}
     boxed = SamplerConfig(clip_denoised=True, x0_bounds=np.array([[0.0, -1.0], [1.0, 2.0]], np.float32))
     assert boxed.to_dict()["x0_bounds"] == [[0.0, -1.0], [1.0, 2.0]]
     np.testing.assert_array_equal(SamplerConfig.from_dict(boxed.to_dict()).x0_bounds, boxed.x0_bounds)
