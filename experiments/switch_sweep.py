@@ -23,6 +23,7 @@ import json
 import pathlib
 
 from stitch_jax import cli, paths, runner
+from stitch_jax.data.io import load_npz, save_npz
 from stitch_jax.suites.load import load_suite
 
 
@@ -60,6 +61,20 @@ def denoiser_identity(config: dict) -> str:
     return json.dumps([config["seed"], stitch.get("diffusion"), stitch.get("diffusion_overrides")], sort_keys=True)
 
 
+def cached_dataset(cache_dir, suite, config: dict):
+    """The sweep's dataset (`runner.config_dataset`); with a `cache_dir`, loaded from the file named by the task,
+    dataset_seed and dataset_transitions there when it exists, else generated and saved there."""
+    if cache_dir is None:
+        return runner.config_dataset(suite, config)
+    path = cache_dir / f"{config['task']}_d{config['dataset_seed']}_n{config['dataset_transitions']}.npz"
+    if path.is_file():
+        print(f"== dataset from {path}", flush=True)
+        return load_npz(path)
+    data = runner.config_dataset(suite, config)
+    save_npz(path, data)
+    return data
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     cli.add_evaluate_arguments(p)
@@ -67,6 +82,9 @@ def parse_args(argv=None):
                    help="'NAME|KEY=VALUE|...' (repeatable)")
     p.add_argument("--share-denoiser", action="store_true",
                    help="later settings load the STITCH-OPE denoiser that the first setting trained")
+    p.add_argument("--data-cache", type=pathlib.Path,
+                   help="a folder of generated datasets: the sweep's dataset is loaded from "
+                        "<task>_d<dataset_seed>_n<dataset_transitions>.npz there when it exists, else saved there")
     return p.parse_args(argv)
 
 
@@ -89,7 +107,7 @@ def main(argv=None):
     out = pathlib.Path(args.out or f"runs/switch_sweep/{args.task}")
     out.mkdir(parents=True, exist_ok=True)
     suite = load_suite(common["task"], common["suite_root"])
-    data = runner.config_dataset(suite, common)
+    data = cached_dataset(args.data_cache, suite, common)
     trainers = {}  # denoiser_identity -> the name of the first setting that trains that denoiser
     for name, config in configs.items():
         trainer = trainers.setdefault(denoiser_identity(config), name)

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from stitch_jax import cli, runner
+from stitch_jax.data.transitions import Transitions
 from stitch_jax.estimators.base import BatchedEstimator, first_nonfinite
 from stitch_jax.suites.load import load_suite
 
@@ -609,3 +610,24 @@ def test_dataset_seed_draws_another_dataset_of_the_same_behavior(tmp_path):
     with pytest.raises(ValueError, match="dataset_seed"):
         runner.run_evaluation({**config, "dataset_seed": 2}, tmp_path, registry=REGISTRY, suite=SUITE,
                               resume=True, figures=False, **QUIET)
+
+
+def test_switch_sweep_data_cache_saves_the_dataset_once_and_loads_it_after(tmp_path, monkeypatch):
+    """--data-cache DIR: the first sweep generates the dataset and saves it under a name holding the task, dataset
+    seed and size; a second sweep loads it (equal arrays) without generating."""
+    sweep = _load_switch_sweep()
+    made, seen = [], []
+    data = Transitions(np.ones((4, 3)), np.zeros((4, 1)), np.arange(4.0), np.ones((4, 3)),
+                       np.array([0, 0, 0, 1], bool), np.zeros(4, bool))
+    monkeypatch.setattr(sweep.runner, "config_dataset", lambda suite, config: made.append(1) or data)
+    monkeypatch.setattr(sweep.runner, "run_evaluation",
+                        lambda config, run_dir, data=None, **kw: seen.append(data) or _write_one_row(run_dir))
+    argv = ["--task", "pendulum", "--estimators", "stitch", "--no-progress", "--out", str(tmp_path / "out"),
+            "--set", "dataset_seed=3", "--set", "dataset_transitions=4", "--data-cache", str(tmp_path / "cache"),
+            "--setting", "a"]
+    sweep.main(argv)
+    assert made == [1] and (tmp_path / "cache" / "pendulum_d3_n4.npz").is_file()
+    sweep.main(argv[:-1] + ["b"])
+    assert made == [1]
+    np.testing.assert_array_equal(seen[1].rewards, data.rewards)
+    np.testing.assert_array_equal(seen[1].terminals, data.terminals)
