@@ -145,9 +145,6 @@ def trace_stitch(diffusion, init_states, key, T_gen: int, target_score, behavior
     Returns (Rollouts, stats {name: [C, D]} summed over the samples alive at each chunk's start, weights [C] (how
     many), terminal_position [N], terminal_onset [N] (`termination_site`)).
     """
-    if guidance.enabled and guidance.guide_x0:
-        raise ValueError("trace_stitch cannot tell the guide of GuidanceConfig.guide_x0 (inside the denoiser's mean) "
-                         "from the denoiser's move; diagnose without it")
     T = diffusion.config.horizon
     rollouts, (stats, unhealthy) = stitch(diffusion, init_states, key, T_gen, target_score, behavior_score, guidance,
                                           is_terminal, sampler=sampler, unroll=unroll,

@@ -8,7 +8,7 @@ results.md is printed and appended to OUT/sweep.md:
     PYTHONPATH=. .venv/bin/python experiments/switch_sweep.py --task hopper --estimators stitch --trials 1 \\
         --set seed=1 --set fit.stitch.n_samples=8 --set fit.stitch.diffusion=.gpu-state/denoiser_hopper_s1 \\
         --set 'fit.stitch.diffusion_overrides={}' --out runs/switches_cpu/hopper \\
-        --setting default --setting 'score_in_clip|fit.stitch.guidance.score_in_clip=true'
+        --setting default --setting 'refscore|fit.stitch.score_mode="reference"'
 
 `--setting 'NAME|KEY=VALUE|KEY=VALUE ...'` (repeatable, run in order; NAME alone = the common settings; a setting
 that raises gets a FAILED row and the sweep goes on). The common arguments are those of `python -m stitch_jax

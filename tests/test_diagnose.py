@@ -86,7 +86,7 @@ def _normal_cdf(x):
 
 
 def test_traced_stitch_reproduces_reconstruction_guidance():
-    guidance = GuidanceConfig.pendulum(action_scale=0.25, reconstruction_scale=0.3, score_in_clip=True)
+    guidance = GuidanceConfig.pendulum(action_scale=0.25, reconstruction_scale=0.3)
     (ro, stats, weights, _, _), plain = _run(guidance, unit_gaussian_score(3.0))
     np.testing.assert_allclose(ro.states, plain.states, atol=1e-5)
     np.testing.assert_allclose(ro.actions, plain.actions, atol=1e-5)

@@ -157,18 +157,18 @@ def _tanh_policy_score():
     return lambda obs, act: score(policy, params, obs, act, mode="autodiff")
 
 
-def test_score_in_clip_pulls_actions_back_from_past_the_tanh_clip():
+def test_autodiff_tanh_score_is_flat_past_the_clip():
+    """The tanh-Gaussian's log-density is flat past its ±(1 − 1e-6) clip, so its autodiff guide is exactly 0 there
+    (actions that left [-1, 1] are not pulled back) and non-zero inside."""
     target = _tanh_policy_score()
     s = jnp.zeros((4, 2))
     a = jnp.array([[1.3], [-1.0], [-2.0], [0.1]])
     base = dict(action_scale=0.2, use_neg_grad=False, normalize_grad=True, clamp=False)
     plain = np.asarray(guide_direction(GuidanceConfig(**base), s, a, target, None))
-    fixed = np.asarray(guide_direction(GuidanceConfig(**base, score_in_clip=True), s, a, target, None))
-    np.testing.assert_array_equal(plain[:3], 0.0)  # flat log-density past the clip: no pull back
-    np.testing.assert_allclose(fixed[:3, 0], [-0.2, 0.2, 0.2], rtol=1e-5)  # unit rows pointing back inside
-    np.testing.assert_array_equal(fixed[3], plain[3])  # unchanged inside the clip
+    np.testing.assert_array_equal(plain[:3], 0.0)
+    assert abs(plain[3, 0]) > 0.1
 
 
 def test_new_switches_default_to_todays_behaviour():
     new = GuidanceConfig()
-    assert (new.score_in_clip, new.reconstruction_scale) == (False, 0.0)
+    assert new.reconstruction_scale == 0.0

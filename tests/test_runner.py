@@ -254,7 +254,7 @@ def test_cli_set_parses_nested_typed_keys():
         "--set", "fit.stitch.n_samples=16", "--set", "fit.stitch.guidance.action_scale=1",
         "--set", "fit.stitch.guidance.use_neg_grad=false", "--set", "fit.fqe.iterations=250",
         "--set", "figures.rollout_dims=[0, 2]", "--set", "dataset_transitions=5000",
-        "--set", "fit.stitch.guidance.reconstruction_scale=0.3", "--set", "fit.stitch.guidance.score_in_clip=true"])
+        "--set", "fit.stitch.guidance.reconstruction_scale=0.3", "--set", "fit.stitch.guidance.condition_first=false"])
     config = cli.eval_config_from_args(args)
     assert config["trials"] == 4 and config["jobs"] == 3 and config["estimators"] == ["stitch", "fqe"]
     stitch = config["fit"]["stitch"]
@@ -262,7 +262,7 @@ def test_cli_set_parses_nested_typed_keys():
     assert stitch["guidance"]["action_scale"] == 1.0 and type(stitch["guidance"]["action_scale"]) is float
     assert stitch["guidance"]["use_neg_grad"] is False and stitch["reward"] == "true"
     # a GuidanceConfig field the config does not list yet may be added
-    assert stitch["guidance"]["reconstruction_scale"] == 0.3 and stitch["guidance"]["score_in_clip"] is True
+    assert stitch["guidance"]["reconstruction_scale"] == 0.3 and stitch["guidance"]["condition_first"] is False
     assert config["fit"]["fqe"] == {"iterations": 250} and config["figures"]["rollout_dims"] == [0, 2]
     assert config["dataset_transitions"] == 5000  # a null default takes any JSON value
 

@@ -266,44 +266,33 @@ def test_clip_denoised_needs_bounds_of_the_right_shape():
         SamplerConfig(clip_denoised=True, x0_bounds=np.zeros((3, 3)))
 
 
-def _guided_action_mean(D, shift, on_x0):
+def _guided_action_mean(D, shift):
     """Exact mean (normalised) of the action column after the D-step chain of the Gaussian denoiser when a constant
-    normalised `shift` is added every step to the posterior mean (`on_x0` False) or to x̂₀ (True: c1_t · shift)."""
+    normalised `shift` is added every step to the posterior mean."""
     sch = {k: np.asarray(v, np.float64) for k, v in vars(cosine_schedule(D)).items()}
     m, mu0, s0 = 0.0, float(MU0[S]), float(S0[S])
     for t in range(D - 1, -1, -1):
         a = np.sqrt(sch["alphas_cumprod"][t])
         var = a**2 * s0**2 + 1 - a**2
         c1, c2 = sch["posterior_mean_coef1"][t], sch["posterior_mean_coef2"][t]
-        m = (c1 * a * s0**2 / var + c2) * m + c1 * mu0 * (1 - a**2 * s0**2 / var) + (c1 if on_x0 else 1.0) * shift
+        m = (c1 * a * s0**2 / var + c2) * m + c1 * mu0 * (1 - a**2 * s0**2 / var) + shift
     return m
 
 
-def test_guide_x0_moves_the_clean_estimate_so_its_effect_is_scaled_by_the_posterior_weight():
-    """A constant raw score c with action_scale s (no normalisation): the default guide adds s·c to the posterior
-    mean at every step, guide_x0 adds it to x̂₀, i.e. c1_t·s·c to the mean. Both final action means match their exact
-    recursions (4000 × 3 action entries: SE ≈ 0.015 normalised), and differ from each other; at t = 0 (c1 = 1)
-    the two agree exactly. guide_x0 with DDIM or reconstruction guidance is refused."""
+def test_the_guide_moves_the_posterior_mean_by_its_full_step_at_every_level():
+    """A constant raw score c with action_scale s (no normalisation): the guide adds s·c to the posterior mean at
+    every step, so the final action mean matches the exact recursion (4000 × 3 action entries: SE ≈ 0.015
+    normalised), well away from the unguided chain's."""
     n, D, raw_shift = 4000, 32, 0.3
     cond = jnp.zeros((n, S))
     key = jax.random.PRNGKey(8)
     constant = lambda obs, act: jnp.full_like(act, raw_shift)  # noqa: E731
     base = dict(action_scale=1.0, use_neg_grad=False, normalize_grad=False, clamp=False)
     std_a = float(NORM.std[S])
-    for on_x0 in (False, True):
-        x = sample(make_diffusion(D=D), cond, key, constant, None, GuidanceConfig(**base, guide_x0=on_x0))
-        z = np.asarray(NORM.normalize(x))[:, 1:, S]
-        np.testing.assert_allclose(z.mean(), _guided_action_mean(D, raw_shift / std_a, on_x0), atol=0.05)
-    assert _guided_action_mean(D, raw_shift / std_a, False) - _guided_action_mean(D, raw_shift / std_a, True) > 0.5
-    one_step = [sample(make_diffusion(D=1), cond[:64], key, constant, None, GuidanceConfig(**base, guide_x0=v))
-                for v in (False, True)]
-    np.testing.assert_allclose(one_step[0], one_step[1], atol=1e-5)
-    with pytest.raises(ValueError, match="guide_x0"):
-        sample_chunk(make_diffusion(D=D), cond[:4], key, constant, None, GuidanceConfig(**base, guide_x0=True),
-                     sampler=SamplerConfig(method="ddim", steps=4))
-    with pytest.raises(ValueError, match="guide_x0"):
-        sample_chunk(make_diffusion(D=D), cond[:4], key, constant, None,
-                     GuidanceConfig(**base, guide_x0=True, reconstruction_scale=0.3))
+    x = sample(make_diffusion(D=D), cond, key, constant, None, GuidanceConfig(**base))
+    z = np.asarray(NORM.normalize(x))[:, 1:, S]
+    np.testing.assert_allclose(z.mean(), _guided_action_mean(D, raw_shift / std_a), atol=0.05)
+    assert _guided_action_mean(D, raw_shift / std_a) - _guided_action_mean(D, 0.0) > 0.5
 
 
 @pytest.mark.parametrize("sampler, guidance", [

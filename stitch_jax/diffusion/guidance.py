@@ -34,21 +34,8 @@ imposed on m *before* the first score evaluation, so row 0's action is guided by
 s_0. The reference (`condition_first=False`) evaluates the first repetition at the un-inpainted posterior mean,
 whose row-0 state is not s_0.
 
-Fixes of issue #12 (experiments/results/diagnosis/), each off by default (today's behaviour, bit for bit):
-
-- `score_in_clip = True`: the scores are evaluated at actions clipped to ±SCORE_CLIP. A tanh-Gaussian's
-  log-density is flat past its ±(1 − 1e-6) clip, so its autodiff score is exactly 0 there and actions that
-  left [-1, 1] are never pulled back; at the clipped action the score points back inside whenever the
-  pre-tanh mean μ and std σ satisfy 2σ² < atanh(SCORE_CLIP) − |μ| ≈ 3.8 − |μ|.
-- `guide_x0 = True`: the guide moves the denoiser's clean estimate x̂₀ (raw units, before any x̂₀ clip) instead of
-  the posterior mean, and the step's mean is the posterior mean of the guided x̂₀ (DDPM sampler only). The guide's
-  effect on x_{t−1} is then c1_t · guide, with c1_t = √ᾱ_{t−1} β_t / (1 − ᾱ_t) the posterior's weight of x̂₀:
-  small at high noise and 1 at t = 0, i.e. guidance scaled to the noise level, and the scores are evaluated at the
-  clean estimate's actions, where a policy's density is meaningful (as universal / manifold-constrained guidance
-  evaluate their guide on x̂₀: Bansal et al. 2023, Chung et al. 2022). The reference guides the posterior mean
-  with the full step at every noise level, so its guided actions drift by up to 256 guide steps.
-- `reconstruction_scale = c > 0`: reconstruction guidance, the guide also moves the states through the
-  denoiser's Jacobian (`stitch_jax.diffusion.reconstruction`; DDPM sampler).
+Off by default: `reconstruction_scale = c > 0`, reconstruction guidance: the guide also moves the states through
+the denoiser's Jacobian (`stitch_jax.diffusion.reconstruction`; DDPM sampler).
 """
 
 import math
@@ -61,16 +48,12 @@ from flax import struct
 Score = Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray]
 """`score(obs [..., S], act [..., A]) -> ∇ₐ log π(act | obs) [..., A]`."""
 
-SCORE_CLIP = 1.0 - 1e-3
-"""`score_in_clip`: scores are evaluated at actions clipped to ±SCORE_CLIP (inside the tanh-Gaussian's clip)."""
-
-
 @struct.dataclass
 class GuidanceConfig:
     """Guidance hyperparameters. Numbers are traced (sweeps don't recompile); switches are static.
 
     `k_guide = 0` disables guidance (plain conditional sampling; the scores are never evaluated).
-    `score_in_clip`, `reconstruction_scale` (static, >= 0; 0 = off) and `guide_x0`: see the module doc (issue #12).
+    `reconstruction_scale` (static, >= 0; 0 = off): see the module doc.
     """
 
     action_scale: float = 0.5
@@ -82,13 +65,10 @@ class GuidanceConfig:
     k_guide: int = struct.field(pytree_node=False, default=1)
     adaptive: bool = struct.field(pytree_node=False, default=False)
     condition_first: bool = struct.field(pytree_node=False, default=True)
-    score_in_clip: bool = struct.field(pytree_node=False, default=False)
     reconstruction_scale: float = struct.field(pytree_node=False, default=0.0)
-    guide_x0: bool = struct.field(pytree_node=False, default=False)
 
     def __post_init__(self):
-        for name in ("use_neg_grad", "normalize_grad", "clamp", "adaptive", "condition_first", "score_in_clip",
-                     "guide_x0"):
+        for name in ("use_neg_grad", "normalize_grad", "clamp", "adaptive", "condition_first"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"GuidanceConfig.{name} must be a bool, got {getattr(self, name)!r}")
         if isinstance(self.k_guide, bool) or not isinstance(self.k_guide, int) or self.k_guide < 0:
@@ -160,8 +140,6 @@ def guide_direction(guidance: GuidanceConfig, states, actions, target_score: Sco
     states [..., S], actions [..., A] (raw); `behavior_score` is only called when `use_neg_grad`.
     """
     g = guidance
-    if g.score_in_clip:
-        actions = jnp.clip(actions, -SCORE_CLIP, SCORE_CLIP)
     gp = target_score(states, actions)
     if g.normalize_grad and not g.clamp:
         gp = _unit_rows(gp)

@@ -40,17 +40,14 @@ def posterior_mean(schedule: Schedule, x0, x_t, t):
     return _at(schedule.posterior_mean_coef1, t) * x0 + _at(schedule.posterior_mean_coef2, t) * x_t
 
 
-def denoise_mean(model, params, schedule: Schedule, x_t, t, predict_epsilon: bool, x0_clip=None, x0_guide=None):
+def denoise_mean(model, params, schedule: Schedule, x_t, t, predict_epsilon: bool, x0_clip=None):
     """Reverse-step mean and std of x_{t-1} given x_t: `x_t [B,T,C]`, `t [B]` -> (`mean [B,T,C]`, `std [B,1,1]`).
 
     std = exp(0.5 * clipped posterior log variance) (about 1e-10 at t = 0; samplers add no noise there).
-    `x0_guide`: a function `[B,T,C] -> [B,T,C]` applied to x̂₀ first (guidance on the clean estimate); None: none.
     `x0_clip [2, C]` (normalised lower / upper bounds) clips x̂₀ per column before the posterior mean; None: no clip.
     """
     out = model.apply(params, x_t, t)
     x0 = predict_x0(schedule, x_t, t, out, predict_epsilon)
-    if x0_guide is not None:
-        x0 = x0_guide(x0)
     if x0_clip is not None:
         x0 = jnp.clip(x0, x0_clip[0], x0_clip[1])
     std = jnp.exp(0.5 * _at(schedule.posterior_log_variance_clipped, t))

@@ -11,7 +11,7 @@ x_t, of the guide's objective evaluated on the denoiser's clean estimate x̂₀(
     μ ← μ + c · g / (‖g‖ over the S+A entries of each row + 1e-6)     (normalised units, every step, t = 0 too)
 
 so the states move the way the denoiser couples them to the actions. `guide_direction` is the configured guide
-(target score, negative behavior score, normalisation / clamp, `score_in_clip`), evaluated at U(x̂₀) with row 0's
+(target score, negative behavior score, normalisation / clamp), evaluated at U(x̂₀) with row 0's
 state set to the conditioning state; the adaptive factor is not applied to the push.
 
 Reconstruction guidance: Ho et al. 2022 ("Video diffusion models", §3.1, the fix for the incoherence of

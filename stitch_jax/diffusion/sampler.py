@@ -6,7 +6,6 @@ DDPM (the default, `SamplerConfig()`: every one of the D training steps):
     for t = D-1 .. 0 (one lax.scan step each, schedule arrays indexed by t):
         μ, σ = posterior mean / std of x_{t-1} given x_t      (denoise_mean; x̂₀ not clipped)
         m = guide_actions(U(μ))                              (raw units; s_0 re-imposed)
-        (GuidanceConfig.guide_x0: the guide moves U(x̂₀) instead, before the clip, and μ is formed from it: m = U(μ))
         (reconstruction guidance, GuidanceConfig.reconstruction_scale > 0: N(m) += its push, see reconstruction.py)
         x = N(m) + σ·z,  z ~ N(0, I), no noise at t = 0;  x[:, 0, :S] = c
     return U(x) with row 0's state set to the raw conditioning state exactly
@@ -159,9 +158,8 @@ class SamplerStep(NamedTuple):
     units (`diffusion.normalizer.unnormalize` gives raw ones).
 
     t: the step's level (int32 `[]`: DDPM t = D−1 .. 0, DDIM τ_K .. τ_1). x: its input x_t (row 0's state
-    conditioned). mean: the mean of x_{t−1} the denoiser gives, before guidance (with `GuidanceConfig.guide_x0`, the
-    posterior mean of the guided x̂₀). guided: that mean after guidance (`mean` itself without guidance or with
-    `guide_x0`). push: the reconstruction-guidance push, None when that is off. noise: the noise added, σ z (0 at
+    conditioned). mean: the mean of x_{t−1} the denoiser gives, before guidance. guided: that mean after guidance
+    (`mean` itself without guidance). push: the reconstruction-guidance push, None when that is off. noise: the noise added, σ z (0 at
     DDPM's t = 0). x_next: x_{t−1} = guided + push + noise with row 0's state conditioned. cond_states: the chunk's
     raw conditioning states `[n, S]`.
     """
@@ -210,8 +208,8 @@ class ChunkContext:
 
 def ddpm_step(ctx: ChunkContext, x, t, noise) -> SamplerStep:
     """One guided DDPM step from level `t` (int32 `[]`): x_t `[n, T, S+A]` and its noise draw z (both normalised)
-    -> the step, `x_next` = x_{t−1}. Posterior mean and std, then the guide (on the mean; with `guide_x0` on x̂₀;
-    with reconstruction guidance plus its push), then σ z (none at t = 0)."""
+    -> the step, `x_next` = x_{t−1}. Posterior mean and std, then the guide (with reconstruction guidance plus its
+    push), then σ z (none at t = 0)."""
     d, guidance = ctx.diffusion, ctx.guidance
     push = None
     if guidance.enabled and guidance.reconstruction_scale > 0:
@@ -219,11 +217,6 @@ def ddpm_step(ctx: ChunkContext, x, t, noise) -> SamplerStep:
                                                 guidance, model=ctx.model)
         guided = ctx.guide(mean, t, None)
         moved = guided + push
-    elif guidance.enabled and guidance.guide_x0:
-        mean, sigma = denoise_mean(ctx.model, d.params, d.schedule, x, jnp.full((x.shape[0],), t, jnp.int32),
-                                   d.config.predict_epsilon, x0_clip=ctx.x0_clip,
-                                   x0_guide=lambda x0: ctx.guide(x0, t, None))
-        guided = moved = mean
     else:
         mean, sigma = denoise_mean(ctx.model, d.params, d.schedule, x, jnp.full((x.shape[0],), t, jnp.int32),
                                    d.config.predict_epsilon, x0_clip=ctx.x0_clip)
@@ -286,11 +279,6 @@ def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score |
     if reconstruct and sampler.clip_denoised:
         raise ValueError("x̂₀ clipping (SamplerConfig.clip_denoised) is not implemented with reconstruction guidance "
                          "(GuidanceConfig.reconstruction_scale > 0)")
-    guide_x0 = guidance.enabled and guidance.guide_x0
-    if guide_x0 and (reconstruct or sampler.method != "ddpm"):
-        raise ValueError(f"guidance of the clean estimate (GuidanceConfig.guide_x0) needs the DDPM sampler without "
-                         f"reconstruction guidance, got method {sampler.method!r}, reconstruction_scale "
-                         f"{guidance.reconstruction_scale}")
     if reconstruct and sampler.method != "ddpm":
         raise ValueError(f"reconstruction guidance (GuidanceConfig.reconstruction_scale > 0) needs the DDPM sampler, "
                          f"got method {sampler.method!r}")
