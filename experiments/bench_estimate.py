@@ -72,6 +72,20 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+def check(argv=None) -> list:
+    """`argv` parsed and validated as `main` does, without running anything (no eval configs: returns [])."""
+    args = parse_args(argv)
+    if not all(k.strip().isdigit() for k in f"{args.trials},{args.unroll}".split(",")):
+        raise ValueError(f"--trials and --unroll take comma-separated ints, got {args.trials!r} and {args.unroll!r}")
+    SamplerConfig(method=args.sampler, steps=args.sampler_steps, eta=args.eta,
+                  matmul_dtype=args.matmul_dtype).n_steps(8 if args.tiny else 256)
+    if args.matmul_precision:
+        before = jax.config.jax_default_matmul_precision
+        jax.config.update("jax_default_matmul_precision", args.matmul_precision)
+        jax.config.update("jax_default_matmul_precision", before)
+    return []
+
+
 def build(args, unroll):
     """Random-init hopper-shaped estimator and its stacked target params."""
     if args.tiny:

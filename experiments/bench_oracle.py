@@ -41,6 +41,16 @@ def parse_args(argv=None):
     return args
 
 
+def check(argv=None) -> list:
+    """`argv` parsed and validated as `main` does, without running anything (no eval configs: returns [])."""
+    from stitch_jax.envs.registry import TASKS
+
+    args = parse_args(argv)
+    if args.task not in TASKS:
+        raise ValueError(f"--task {args.task!r} is not a task; known: {', '.join(TASKS)}")
+    return []
+
+
 def timed(fn):
     start = time.perf_counter()
     out = jax.block_until_ready(fn())

@@ -82,7 +82,7 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> dict:
+def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True, help="JSON output path")
     parser.add_argument("--tiny", action="store_true", help="tiny model and data: a CPU smoke run")
@@ -94,7 +94,17 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     if args.repeats < 3:
         parser.error("--repeats must be >= 3")
+    return args
 
+
+def check(argv=None) -> list:
+    """`argv` parsed and validated as `main` does, without running anything (no eval configs: returns [])."""
+    parse_args(argv)
+    return []
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
     base, obs_dim, act_dim, n = base_config(args.tiny)
     batches = args.batch or ([16, 64] if args.tiny else [128, 1024])
     block = args.block or (20 if args.tiny else 1000)

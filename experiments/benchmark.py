@@ -20,6 +20,9 @@ consistency  The behavior policy evaluated as a target by STITCH-OPE (guided, un
              its oracle value, with the fraction of generated rollouts that terminate before the horizon vs the
              real fraction; and that fraction per target for STITCH-OPE vs real rollouts.
 
+ablations and consistency use the eval phase's STITCH denoiser in WORK/eval/stitch/denoiser, and train it there
+first when the eval phase has not run in WORK (a fresh machine).
+
 Everything lands in --out (default experiments/results/<task>): results.json / .md, figures/, curve.json / .md /
 .png, ablations.json / .md, consistency.json / .md.
 """
@@ -97,6 +100,14 @@ def stitch_denoiser(config, data, work: pathlib.Path):
     raw.update(settings.get("diffusion_overrides") or {})
     return (DiffusionConfig.from_dict(raw), runner.estimator_key(config["seed"], "stitch", "denoiser"),
             work / "eval" / "stitch" / "denoiser")
+
+
+def eval_denoiser(config, data, work: pathlib.Path):
+    """The eval phase's STITCH denoiser, resolved in WORK/eval/stitch as the runner resolves it: loaded when it was
+    trained (or exported) there, else trained there now (on a fresh machine, where the eval phase did not run)."""
+    kwargs, _ = runner.fit_keywords("stitch", config["fit"]["stitch"], data, config["seed"], work / "eval" / "stitch",
+                                    False)
+    return kwargs["diffusion"]
 
 
 def fitted_stitch(config, suite, data, diffusion, reward=None, **changes):
@@ -220,14 +231,12 @@ def reward_rmse(reward, data) -> float:
 
 
 def phase_ablations(args, config, suite, data, work, out, deadline):
-    from stitch_jax.diffusion.train import load_trained_diffusion
     from stitch_jax.estimators.base import evaluate
     from stitch_jax.reward import TrueReward
 
     store_path = work / "ablations.json"
     store = _store(store_path)
-    _, _, run_dir = stitch_denoiser(config, data, work)
-    model = load_trained_diffusion(run_dir)
+    model = eval_denoiser(config, data, work)
     key = runner.estimator_key(config["seed"], "stitch", "estimate")
     base = fitted_stitch(config, suite, data, model)
     if suite.task.true_reward is not None:
@@ -315,7 +324,6 @@ def termination_fraction(estimator, params, key, trials, horizon):
 
 def phase_consistency(args, config, suite, data, work, out, deadline):
     from stitch_jax.diffusion.guidance import GuidanceConfig
-    from stitch_jax.diffusion.train import load_trained_diffusion
     from stitch_jax.envs.rollout import rollout_trajectories
 
     store_path = work / "consistency.json"
@@ -331,8 +339,7 @@ def phase_consistency(args, config, suite, data, work, out, deadline):
                          "behavior_terminated": float(1 - np.asarray(traj.alive)[..., -1].mean()),
                          "targets_terminated": (1 - np.asarray(targets.alive)[..., -1].mean(1)).tolist()}
         _save(store_path, store)
-    _, _, run_dir = stitch_denoiser(config, data, work)
-    model = load_trained_diffusion(run_dir)
+    model = eval_denoiser(config, data, work)
     key = runner.estimator_key(config["seed"], "consistency", "estimate")
     trials = config["trials"]
     store.setdefault("estimators", {})
@@ -386,7 +393,7 @@ def write_consistency(store, suite, out):
 PHASES = {"curve": phase_curve, "eval": phase_eval, "ablations": phase_ablations, "consistency": phase_consistency}
 
 
-def main(argv=None):
+def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", required=True)
     parser.add_argument("--config", help="eval config (default experiments/configs/eval/<task>.json)")
@@ -404,15 +411,35 @@ def main(argv=None):
                         default=["stitch", "naive", "pdis", "wpdis", "mbr", "fqe", "dr", "dre", "dwm", "pgd"])
     parser.add_argument("--deadline-s", type=float, default=None, help="stop cleanly before this many seconds")
     args = parser.parse_args(argv)
-    from stitch_jax.suites.load import load_suite
+    args.phases = (args.phases.split(",") if args.phases else
+                   (list(PHASES) if args.task == "hopper" else ["curve", "eval"]))
+    unknown = [phase for phase in args.phases if phase not in PHASES]
+    if unknown:
+        parser.error(f"--phases: unknown phase(s) {', '.join(unknown)}; known: {', '.join(PHASES)}")
+    return args
 
-    deadline = Deadline(args.deadline_s)
+
+def benchmark_config(args) -> dict:
+    """The eval config of parsed arguments: --config (default the task's) with the --set overrides applied."""
     config = runner.load_config(args.config or f"experiments/configs/eval/{args.task}.json")
     for kv in args.overrides:
         k, v = kv.split("=", 1)
         config = runner.apply_override(config, k, v)
-    phases = (args.phases.split(",") if args.phases else
-              (list(PHASES) if args.task == "hopper" else ["curve", "eval"]))
+    return config
+
+
+def check(argv=None) -> list:
+    """`argv` parsed and validated as `main` does, without running anything: [the eval config]."""
+    return [benchmark_config(parse_args(argv))]
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    from stitch_jax.suites.load import load_suite
+
+    deadline = Deadline(args.deadline_s)
+    config = benchmark_config(args)
+    phases = args.phases
     work = pathlib.Path(args.work or f"runs/benchmark/{args.task}")
     out = pathlib.Path(args.out or f"experiments/results/{args.task}")
     work.mkdir(parents=True, exist_ok=True)

@@ -61,6 +61,17 @@ def markdown(rows) -> str:
     return "\n".join([head] + lines)
 
 
+def check(argv=None) -> list:
+    """`argv` parsed and validated as `main` does, without running anything: the eval config once per sampler, its
+    `fit.stitch.sampler` set to that sampler's fields over the config's."""
+    args = parse_args(argv)
+    config = cli.eval_config_from_args(args)
+    stitch = config["fit"].get("stitch", {})
+    return [{**config, "fit": {**config["fit"], "stitch": {**stitch, "sampler": {**stitch.get("sampler", {}),
+                                                                                  **parse_sampler(text)}}}}
+            for text in args.samplers.split(",")]
+
+
 def main(argv=None):
     args = parse_args(argv)
     samplers = [(text.strip(), parse_sampler(text)) for text in args.samplers.split(",")]

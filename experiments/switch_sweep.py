@@ -70,8 +70,9 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def main(argv=None):
-    args = parse_args(argv)
+def setting_configs(args) -> tuple:
+    """(the common eval config, {setting name: its eval config}) of parsed arguments; SystemExit for settings that
+    share a name or change the shared dataset."""
     names = [name for name, _ in args.settings]
     if len(set(names)) != len(names):
         raise SystemExit(f"--setting names must differ, got {names}")
@@ -86,6 +87,17 @@ def main(argv=None):
                 raise SystemExit(f"--setting {name!r} changes {key!r}: the settings share one dataset; set it with "
                                  f"--set for all of them")
         configs[name] = config
+    return common, configs
+
+
+def check(argv=None) -> list:
+    """`argv` parsed and validated as `main` does, without running anything: the eval config of every setting."""
+    return list(setting_configs(parse_args(argv))[1].values())
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    common, configs = setting_configs(args)
     out = pathlib.Path(args.out or f"runs/switch_sweep/{args.task}")
     out.mkdir(parents=True, exist_ok=True)
     suite = load_suite(common["task"], common["suite_root"])
