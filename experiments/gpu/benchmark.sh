@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # experiments/benchmark.py on one suite in one GPU call, resuming from what has landed in the repository:
-#   [ESTIMATORS=a,b] [BENCH_ARGS='...'] bash experiments/gpu/benchmark.sh OUT SECONDS TASK PHASES
-# PHASES: comma list of curve, eval, ablations, consistency; a phase that has landed is not run again
+#   [ESTIMATORS=a,b] [BENCH_ARGS='...'] bash experiments/gpu/benchmark.sh OUT SECONDS TASK [PHASES]
+# PHASES: comma list of curve, eval, ablations, consistency (default benchmark.py's: all four on hopper, curve and
+# eval elsewhere); a phase that has landed is not run again
 # (experiments/gpu/landed.py says which). Results land in experiments/results/<task>/ as benchmark.py writes
 # them: results.{json,md} and figures/ (eval), curve.*, ablations.*, consistency.*. The eval phase keeps the
 # landed rows and runs ESTIMATORS (default: the eval config's list) beside them; the rows the runner finished in a
@@ -11,7 +12,8 @@
 # Returns OUT/<name>.tgz (experiments/results/<task>/ and the log; unpack at the repository root) and
 # OUT/<name>.model.tgz (STITCH-OPE's EMA model when fully trained in this call; unpacks to .gpu-state/<name>/).
 set -u
-out=${1:?usage: benchmark.sh OUT SECONDS TASK PHASES}; budget=${2:?}; task=${3:?}; phases=${4:?}
+out=${1:?usage: benchmark.sh OUT SECONDS TASK [PHASES]}; budget=${2:?}; task=${3:?}
+phases=${4:-$([ "$task" = hopper ] && echo curve,eval,ablations,consistency || echo curve,eval)}
 source "$(dirname "$0")/lib.sh"
 results=experiments/results/$task work=$RUNS_DIR/benchmark/$task
 left=$(python3 experiments/gpu/landed.py left "$task" "$phases" "${ESTIMATORS:-}") || exit 2
