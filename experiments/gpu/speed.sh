@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Speed at hopper shapes in one GPU call, each step in its own process and time limit:
-#   bash experiments/gpu/speed.sh OUT SECONDS [STEP ...]
+#   [SPEED_ARGS='...'] bash experiments/gpu/speed.sh OUT SECONDS [STEP ...]
 # Each step lands as experiments/results/gpu/speed/<step>.json (its script's JSON: the card and versions in meta, a
 # row per measurement) and is not run again once landed; a step cut short lands as <step>.partial.json.
 # Steps (default: estimate ddim32 bf16 f32 tf32 train):
@@ -15,7 +15,9 @@
 #   xla       DDPM, 1 trial, under XLA command buffers for every op kind and with command buffers off
 #             (xla_cmdbuf_all.json, xla_cmdbuf_off.json; the flags are in meta.xla_flags)
 #   profile   a profiler trace of one warm DDPM estimate at T_gen 64 (OUT/<name>.profile.tgz; never "landed")
-# Returns OUT/<name>.tgz (the landed JSONs and the log; unpack at the repository root).
+# SPEED_ARGS: more arguments for every step's script, space-separated (`--tiny`: a CPU check of the steps
+# estimate, f32, tf32, train and oracle). Returns OUT/<name>.tgz (the landed JSONs and the log; unpack at the
+# repository root).
 set -u
 out=${1:?usage: speed.sh OUT SECONDS [STEP ...]}; budget=${2:?}; shift 2
 source "$(dirname "$0")/lib.sh"
@@ -42,10 +44,11 @@ log_to "$LOG_DIR/$name.log"
 log "device: $(device_name)"
 mkdir -p "$work"
 landed=() rc=0
+read -ra speed_args <<< "${SPEED_ARGS:-}"
 measure() {  # measure NAME LIMIT CMD...: step NAME with `--out WORK/NAME.json` appended, then land that JSON
   local label=$1 limit=$2
   shift 2
-  step "$label" "$limit" "$@" --out "$work/$label.json"
+  step "$label" "$limit" "$@" ${speed_args[@]+"${speed_args[@]}"} --out "$work/$label.json"
   (( STEP_RC == 0 )) || rc=$STEP_RC
   [ -f "$work/$label.json" ] || return
   mkdir -p "$speed"
