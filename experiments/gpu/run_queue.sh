@@ -21,6 +21,7 @@ set -u
 out=${1:?usage: run_queue.sh OUT SECONDS [ENTRY ...]}; total=${2:?usage: run_queue.sh OUT SECONDS [ENTRY ...]}
 shift 2
 only=("$@")
+started=$(date +%s)  # SECONDS counts from here, the wheels' installation included
 mkdir -p "$out" && out=$(cd "$out" && pwd) || exit 2
 queue=$(realpath "${QUEUE:-$(dirname "$0")/QUEUE.md}") || exit 2
 cd "$(dirname "$0")/../.." || exit 2
@@ -32,8 +33,7 @@ if [ "${DRY:-0}" = 1 ]; then
 fi
 source experiments/gpu/lib.sh
 MAX_FILES=8
-started=$(date +%s)
-export QUEUE_DEADLINE=$(( started + total - 20 ))  # the last 20 s: the manifest and the file limits
+export QUEUE_DEADLINE=$(( started + total - 15 ))  # the last 15 s: the manifest and the file limits
 STEP_LOG=$out/queue.log
 : > "$STEP_LOG"
 
