@@ -1,7 +1,7 @@
 """The GPU measurement queue (experiments/gpu/): the CPU dry run of every entry of QUEUE.md, which must check out,
 and fail for the typos it is there to catch; the driver's choice of entries, its manifest and the device's file
 limits, on fake entries; the shared shell library's time limits and packing; and what landed.py counts as
-landed. The dry run shares one module fixture, so it runs on one xdist worker."""
+landed. The module is one xdist group: its dry runs start many processes, on one worker."""
 
 import importlib.util
 import json
@@ -14,6 +14,7 @@ import tarfile
 
 import pytest
 
+pytestmark = pytest.mark.xdist_group("test_gpu_queue")
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 GPU = ROOT / "experiments" / "gpu"
 ENV = {**os.environ, "PATH": f"{pathlib.Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
@@ -42,13 +43,14 @@ def test_dry_run_checks_every_entry_of_the_queue(dry_run):
     log = (out / "queue.log").read_text()
     assert done.returncode == 0, done.stdout + done.stderr + log
     names = queue_names()
-    assert len(names) >= 10 and [e["entry"] for e in manifest["entries"]] == names
+    assert len(names) == (GPU / "QUEUE.md").read_text().count("```queue")
+    assert [e["entry"] for e in manifest["entries"]] == names
     assert all(e["status"] == "ran" and e["rc"] == 0 and e["left"] not in ("", "none") for e in manifest["entries"])
     checked = re.search(r"(\d+) of (\d+) commands check out", manifest["check"])
     assert checked and checked[1] == checked[2] and int(checked[2]) >= len(names)
     assert set(re.findall(r"^ok (\S+) / ", log, flags=re.M)) == set(names)
     files = sorted(p.name for p in out.iterdir())  # the device's limits: at most 8 plain files, plain names
-    assert len(files) <= 8 and "more_entries.tar" in files
+    assert len(files) <= 8 and ("more_entries.tar" in files) == (len(names) > 6)
     assert all(re.fullmatch(r"[A-Za-z0-9._-]+", f) and (out / f).is_file() for f in files)
 
 

@@ -36,8 +36,10 @@ for phase in "${todo[@]}"; do
   fi
 done
 read -ra extra <<< "${BENCH_ARGS:-}"
-deadline=$(( $(seconds_left) - 60 ))  # benchmark.py stops between items; the rest lands, packs and exports
-step benchmark $(( deadline + 30 )) python3 experiments/benchmark.py "${args[@]}" --deadline-s "$deadline" \
+# benchmark.py starts no item in its last 90 s (an item may run past its deadline); its hard limit leaves 30 s to
+# land, pack and export
+deadline=$(( $(seconds_left) - 90 ))
+step benchmark $(( deadline + 60 )) python3 experiments/benchmark.py "${args[@]}" --deadline-s "$deadline" \
   ${extra[@]+"${extra[@]}"}
 rc=$STEP_RC
 
