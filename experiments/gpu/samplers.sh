@@ -23,7 +23,7 @@ if [ -f "$results/sampler_sweep.json" ]; then log "nothing left: $results/sample
 args=(--task "$task" --samplers "$samplers" --repeats 2 --no-progress --out "$work")
 read -ra sets <<< "${SETS:-}"
 for assignment in ${sets[@]+"${sets[@]}"}; do args+=(--set "$assignment"); done
-step sampler_sweep $(( $(seconds_left) - 40 )) python3 experiments/sampler_sweep.py "${args[@]}"
+step sampler_sweep $(( $(seconds_left) - 30 )) python3 experiments/sampler_sweep.py "${args[@]}"
 rc=$STEP_RC
 landed=()
 if [ -f "$work/sampler_sweep.json" ]; then

@@ -37,7 +37,7 @@ for assignment in ${sets[@]+"${sets[@]}"}; do args+=(--set "$assignment"); done
 # the estimators last, after SETS (e.g. DWM alone needs its own fit.dwm.diffusion first)
 args+=(--set "estimators=[\"$(sed 's/,/","/g' <<< "${ESTIMATORS:-stitch}")\"]")
 for setting in "${todo[@]}"; do args+=(--setting "$setting"); done
-step sweep $(( $(seconds_left) - 40 )) python3 experiments/switch_sweep.py "${args[@]}"
+step sweep $(( $(seconds_left) - 30 )) python3 experiments/switch_sweep.py "${args[@]}"
 rc=$STEP_RC
 
 landed=() failed=0
