@@ -113,13 +113,13 @@ def lib(script, tmp_path, **env):
 
 
 def test_step_is_limited_by_the_budget_and_skipped_without_time(tmp_path):
-    done = lib('budget_start 2; step slow 100 sleep 20; echo "status $STEP_RC"; step late 100 true; '
-               'echo "status $STEP_RC"', tmp_path, MIN_STEP_S="1")
+    done = lib('budget_start 3; step slow 100 sleep 20; echo "status $STEP_RC"; step late 100 true; '
+               'echo "status $STEP_RC"', tmp_path, MIN_STEP_S="2")  # whole seconds: the limit is 2 or 3
     assert re.findall(r"^status (\d+)$", done.stdout, flags=re.M) == ["124", "75"], done.stdout + done.stderr
-    assert re.search(r"== slow \(.*limit 2 s\)", done.stdout) and "== late skipped" in done.stdout
-    done = lib('budget_start 100; QUEUE_DEADLINE=$(( $(date +%s) + 5 )) budget_start 100; step capped 50 true',
+    assert re.search(r"== slow \(.*limit [23] s\)", done.stdout) and "== late skipped" in done.stdout
+    done = lib('budget_start 100; QUEUE_DEADLINE=$(( $(date +%s) + 6 )) budget_start 100; step capped 50 true',
                tmp_path, MIN_STEP_S="1")
-    assert re.search(r"limit [45] s", done.stdout), done.stdout
+    assert re.search(r"limit [456] s", done.stdout), done.stdout
 
 
 def test_pack_keeps_repository_paths_and_the_size_limit(tmp_path):

@@ -25,7 +25,7 @@
 #                                 written to DEST and packed into TGZ
 #   out_name DEFAULT              the name of this run's archives: QUEUE_ENTRY (set by the queue) or DEFAULT
 
-MAX_FILE_BYTES=${MAX_FILE_BYTES:-16000000}  # the device tool returns files of at most 16 MiB
+MAX_FILE_BYTES=${MAX_FILE_BYTES:-16777216}  # the device tool returns files of at most 16 MiB
 MIN_STEP_S=${MIN_STEP_S:-30}
 STEP_LOG=/dev/null
 STEP_RC=0

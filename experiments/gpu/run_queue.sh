@@ -65,8 +65,9 @@ log "queue: $(date -u +%Y-%m-%dT%H:%M:%SZ), $total s, commit $commit, device: $d
 rows=$(mktemp)
 failed=0 produced=()  # produced: the files the entries wrote, in queue order
 while IFS=$'\t' read -r name estimate run; do
+  [ -n "$name" ] || continue
   if (( ${#only[@]} )) && [[ " ${only[*]} " != *" $name "* ]]; then continue; fi
-  plan=$(PLAN=1 OUT=$out LIMIT=$estimate QUEUE_ENTRY=$name bash -c "$run" 2>&1)
+  plan=$(PLAN=1 OUT=$out LIMIT=$estimate QUEUE_ENTRY=$name bash -c "$run" 2>&1 < /dev/null)
   plan_rc=$?
   todo=$(grep -m1 '^left: ' <<< "$plan")
   todo=${todo#left: }
@@ -87,7 +88,10 @@ while IFS=$'\t' read -r name estimate run; do
       before=$(ls "$out")
       entry_started=$(date +%s)
       log "== $name ($(date -u +%T), limit $limit s): left $todo"
-      OUT=$out LIMIT=$limit QUEUE_ENTRY=$name timeout -k 20 $(( limit + 60 )) bash -c "$run" > "$out/.$name.stdout" 2>&1
+      backstop=$(( limit + 60 ))  # the entry's own steps stop earlier
+      if ! dry && (( left + 10 < backstop )); then backstop=$(( left + 10 )); fi
+      OUT=$out LIMIT=$limit QUEUE_ENTRY=$name timeout -k 10 "$backstop" bash -c "$run" > "$out/.$name.stdout" 2>&1 \
+        < /dev/null
       rc=$?
       seconds=$(( $(date +%s) - entry_started ))
       mapfile -t new_files < <(comm -13 <(echo "$before") <(ls "$out"))
@@ -133,7 +137,8 @@ for file in ${produced[@]+"${produced[@]}"}; do [ -f "$out/$file" ] && archives+
 if (( ${#archives[@]} + 2 > MAX_FILES )); then  # more entries than files: the last ones go into one tar
   bundled=("${archives[@]:MAX_FILES - 3}")
   tar cf "$out/more_entries.tar" -C "$out" "${bundled[@]}" && (cd "$out" && rm -f "${bundled[@]}")
-  log "bundled ${bundled[*]} into more_entries.tar ($(stat -c %s "$out/more_entries.tar") bytes)"
+  size=$(stat -c %s "$out/more_entries.tar")
+  log "bundled ${bundled[*]} into more_entries.tar ($size bytes$( (( size > MAX_FILE_BYTES )) && echo ': over the file limit, it will not come back'))"
 fi
 for item in ${dropped[@]+"${dropped[@]}"}; do log "dropped $item"; done
 
