@@ -170,6 +170,75 @@ def _evaluate(args) -> None:
     runner.print_summary(state, out)
 
 
+def add_rank_arguments(parser: argparse.ArgumentParser) -> None:
+    """`--data`, `--policies` (both required), `--task`, `--estimators`, `--trials`, `--gamma`, `--horizon`,
+    `--oracle`, `--oracle-rollouts`, `--seed`, `--set`, `--out`, `--no-progress`."""
+    from stitch_jax import rank
+
+    parser.add_argument("--data", required=True, help="a D4RL HDF5 file, a Minari dataset directory or an npz")
+    parser.add_argument("--policies", required=True, metavar="SPEC",
+                        help=f"a Python file (its function {rank.DEFAULT_SPEC_FUNCTION}()), file.py:function or "
+                             "module:function, returning (policy, stacked params, names)")
+    parser.add_argument("--task", help="a task of stitch_jax.envs (its reset, termination, horizon and γ); without "
+                                       "it, initial states are the data's episode starts")
+    parser.add_argument("--estimators", default=",".join(rank.DEFAULT_ESTIMATORS),
+                        help=f"comma-separated estimator names (default {','.join(rank.DEFAULT_ESTIMATORS)})")
+    parser.add_argument("--trials", type=int, default=rank.DEFAULT_TRIALS,
+                        help=f"trials per estimator (default {rank.DEFAULT_TRIALS})")
+    parser.add_argument("--gamma", type=float, help=f"discount (default: the task's, else {rank.DEFAULT_GAMMA})")
+    parser.add_argument("--horizon", type=int, help="evaluation horizon (default: the task's, else the longest "
+                                                    "logged episode)")
+    parser.add_argument("--oracle", action="store_true", help="with --task: true values from the task's own "
+                                                              "rollouts of every policy, and each estimator's metrics")
+    parser.add_argument("--oracle-rollouts", type=int, default=256, help="rollouts per policy for --oracle")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", dest="overrides", action="append", default=[], type=parse_assignment,
+                        metavar="KEY=VALUE", help="a fit keyword, e.g. --set fit.fqe.steps=500, or one of behavior "
+                                                  "cloning's, e.g. --set bc.steps=2000 (repeatable; values are "
+                                                  "JSON or plain strings)")
+    parser.add_argument("--out", default="runs/rank", help="output directory (default runs/rank)")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def rank_keywords_from_args(args) -> tuple[dict, dict]:
+    """({estimator: fit keywords}, behavior-cloning keywords) from `--set fit.NAME.KEY=VALUE` / `bc.KEY=VALUE`."""
+    from stitch_jax import runner
+
+    fit, bc = {}, {}
+    for key, text in args.overrides:
+        parts = key.split(".")
+        if len(parts) == 3 and parts[0] == "fit" and all(parts):
+            fit.setdefault(parts[1], {})[parts[2]] = runner.parse_value(text)
+        elif len(parts) == 2 and parts[0] == "bc" and parts[1]:
+            bc[parts[1]] = runner.parse_value(text)
+        else:
+            raise SystemExit(f"rank --set {key}: expected fit.<estimator>.<keyword>=VALUE or bc.<keyword>=VALUE")
+    return fit, bc
+
+
+def _rank(args) -> None:
+    from stitch_jax import rank
+    from stitch_jax.data.io import load_transitions
+
+    names = [n.strip() for n in args.estimators.split(",") if n.strip()]
+    fit, bc = rank_keywords_from_args(args)
+    try:
+        data = load_transitions(args.data)
+        policy, params, policy_names = rank.load_policy_spec(args.policies)
+        state = rank.rank_policies(data, policy, params, policy_names, task=args.task, estimators=names,
+                                   trials=args.trials, horizon=args.horizon, gamma=args.gamma, seed=args.seed,
+                                   fit=fit, bc_kwargs=bc, oracle=args.oracle,
+                                   oracle_rollouts=args.oracle_rollouts, out=args.out, data_source=args.data,
+                                   progress=not args.no_progress)
+    except (ValueError, TypeError, FileNotFoundError) as err:
+        raise SystemExit(f"rank: {err}") from None
+    print(rank.results_markdown(state))
+    print(f"results: {args.out}/{rank.RESULTS_JSON}, {args.out}/{rank.RESULTS_MD}"
+          + (f", figure {state['figure']}" if "figure" in state else ""))
+    if not state["estimators"]:
+        raise SystemExit("rank: every estimator failed (see above)")
+
+
 def _demo(args) -> None:
     from stitch_jax.demo import run_demo
 
@@ -209,6 +278,11 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate = sub.add_parser("evaluate", help="run estimators on a suite; results.json/.md and figures")
     add_evaluate_arguments(evaluate)
     evaluate.set_defaults(func=_evaluate)
+
+    rank = sub.add_parser("rank", help="estimate and rank your own policies on your own logged data (D4RL, Minari, "
+                                       "npz); results.json/.md and a bar chart")
+    add_rank_arguments(rank)
+    rank.set_defaults(func=_rank)
 
     demo = sub.add_parser("demo", help="STITCH-OPE and every baseline on the CPU pendulum suite (runs/demo)")
     demo.add_argument("--out", default="runs/demo", help="run directory (started afresh unless --resume)")

@@ -1,4 +1,5 @@
-"""Evaluation figures (PNG, matplotlib Agg): estimate vs oracle scatter, generated beside real rollouts."""
+"""Evaluation figures (PNG, matplotlib Agg): estimate vs oracle scatter, generated beside real rollouts, values per
+policy as bars with error bars."""
 
 import pathlib
 import warnings
@@ -116,6 +117,37 @@ def rollouts_beside_real(estimator, suite, key, path, *, n_samples: int = 4, dim
     axes[0, 1].legend(fontsize=8, loc="best")
     fig.suptitle(f"{suite.task.name}: target policy {p} (oracle value {suite.oracle_values[p]:.1f}), "
                  f"{states.shape[0]} rollouts each", fontsize=11)
+    fig.tight_layout()
+    path = pathlib.Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def value_bars(names, values: dict, path, *, true_values=None, ylabel: str = "estimated value") -> pathlib.Path:
+    """Grouped bar chart: for every policy in `names` one bar per estimator, its mean ± SE as an error bar.
+
+    values: {estimator name: (mean [P], se [P])}; true_values: optional (mean [P], se [P]) drawn as black
+    markers with their own error bars. Non-finite SEs are drawn without error bars. Writes `path` and returns it.
+    """
+    plt = _pyplot()
+    names = list(names)
+    P, n = len(names), max(len(values), 1)
+    width = 0.8 / n
+    x = np.arange(P)
+    fig, ax = plt.subplots(figsize=(max(5.5, 0.9 * P * (1 + 0.25 * n) + 1.5), 4.2), dpi=120)
+    for i, (estimator, (mean, se)) in enumerate(values.items()):
+        se = np.where(np.isfinite(se), se, 0.0)
+        ax.bar(x - 0.4 + (i + 0.5) * width, mean, width, yerr=se, capsize=3, color=f"C{i % 10}", label=estimator)
+    if true_values is not None:
+        mean, se = true_values
+        ax.errorbar(x, mean, yerr=se, fmt="D", color="black", ms=5, capsize=3, label="true value ± SE")
+    ax.axhline(0.0, color="grey", lw=0.8)
+    ax.set_xticks(x, names, rotation=30 if P > 6 else 0, ha="right" if P > 6 else "center")
+    ax.set_ylabel(ylabel)
+    ax.set_title("mean ± standard error over trials, per policy and estimator", fontsize=10)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
     fig.tight_layout()
     path = pathlib.Path(path)
     fig.savefig(path)

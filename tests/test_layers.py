@@ -24,7 +24,7 @@ LAYERS = (
     ("suites",),
     ("figures",),
     ("runner",),
-    ("demo", "cli", "__main__"),
+    ("demo", "rank", "cli", "__main__"),
 )
 LAYER_OF = {name: i for i, names in enumerate(LAYERS) for name in names}
 

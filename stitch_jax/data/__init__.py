@@ -8,4 +8,5 @@ __getattr__, __dir__ = lazy_namespace(__name__, {
     "pad_terminal_episodes": "windows",
     "Normalizer": "normalize",
     "save_npz": "io", "load_npz": "io", "load_d4rl_hdf5": "io", "load_minari": "io",
+    "load_transitions": "io",
 })

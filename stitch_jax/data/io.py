@@ -53,7 +53,8 @@ def load_d4rl_hdf5(path) -> tuple[Transitions, dict]:
         required = ("observations", "actions", "rewards", "terminals")
         missing = [k for k in required if k not in f]
         if missing:
-            raise ValueError(f"{path}: not a D4RL dataset, missing keys {missing}")
+            raise ValueError(f"{path}: not a D4RL dataset, missing keys {missing} (D4RL files hold observations, "
+                             f"actions, rewards, terminals and optionally timeouts, next_observations)")
         obs = f["observations"][()]
         terminals = f["terminals"][()].astype(bool)
         timeouts = f["timeouts"][()].astype(bool) if "timeouts" in f else np.zeros_like(terminals)
@@ -67,11 +68,15 @@ def load_d4rl_hdf5(path) -> tuple[Transitions, dict]:
     return transitions, metadata
 
 
+MINARI_EPISODE_KEYS = ("observations", "actions", "rewards", "terminations", "truncations")
+
+
 def load_minari(path) -> Transitions:
     """Load a local Minari dataset directory (or its `main_data.hdf5`).
 
     Each group `episode_i` holds `observations [L+1, S]`, `actions [L, A]`, `rewards [L]`, `terminations [L]`
-    and `truncations [L]`; episodes are concatenated in index order.
+    and `truncations [L]`; episodes are concatenated in index order. Dict observation or action spaces (a group
+    instead of an array) are a ValueError: flatten them when collecting.
     """
     path = pathlib.Path(path)
     if path.is_dir():
@@ -87,6 +92,14 @@ def load_minari(path) -> Transitions:
             raise ValueError(f"{path}: no episode_i groups found")
         for name in names:
             ep = f[name]
+            missing = [k for k in MINARI_EPISODE_KEYS if k not in ep]
+            if missing:
+                raise ValueError(f"{path}:{name}: missing {missing}; a Minari episode holds "
+                                 f"{list(MINARI_EPISODE_KEYS)}")
+            nested = [k for k in ("observations", "actions") if isinstance(ep[k], h5py.Group)]
+            if nested:
+                raise ValueError(f"{path}:{name}: {nested[0]} is a dict space ({sorted(ep[nested[0]])}); only Box "
+                                 f"(array) observations and actions can be read: flatten them when collecting")
             obs, act = ep["observations"][()], ep["actions"][()]
             if obs.shape[0] != act.shape[0] + 1:
                 raise ValueError(
@@ -95,5 +108,32 @@ def load_minari(path) -> Transitions:
             terminations = ep["terminations"][()].astype(bool)
             truncations = ep["truncations"][()].astype(bool)
             truncations[-1] |= not terminations[-1]
-            parts.append(Transitions(obs[:-1], act, ep["rewards"][()], obs[1:], terminations, truncations))
+            try:
+                parts.append(Transitions(obs[:-1], act, ep["rewards"][()], obs[1:], terminations, truncations))
+            except ValueError as err:
+                raise ValueError(f"{path}:{name}: {err}") from None
     return Transitions.concatenate(parts)
+
+
+def load_transitions(path) -> Transitions:
+    """Transitions from `path`, whatever it holds: a Minari dataset directory, an HDF5 file with `episode_i`
+    groups (Minari's `main_data.hdf5`) or D4RL's flat arrays (`load_d4rl_hdf5`, metadata dropped), or an npz
+    written by `save_npz`. Missing or malformed files, missing fields (e.g. no actions) and non-finite values are
+    a ValueError (FileNotFoundError for a missing path) that names the file."""
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no dataset at {path}")
+    try:
+        if path.is_dir():
+            return load_minari(path)
+        if path.suffix == ".npz":
+            return load_npz(path)
+        if not h5py.is_hdf5(path):
+            raise ValueError(f"{path}: not a dataset this reads (a D4RL or Minari HDF5 file, a Minari dataset "
+                             f"directory or an npz from save_npz)")
+        with h5py.File(path, "r") as f:
+            minari = any(k.startswith("episode_") for k in f)
+        return load_minari(path) if minari else load_d4rl_hdf5(path)[0]
+    except ValueError as err:
+        message = str(err)
+        raise ValueError(message if message.startswith(str(path)) else f"{path}: {message}") from None

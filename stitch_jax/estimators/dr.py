@@ -15,10 +15,17 @@ Training and batching: the critics train inside `sample_values` exactly as in FQ
 see `critic_hyperparameters`), one pair per (trial, policy); the DR terms are computed for every episode once,
 then `resample` (default True) bootstrap-resamples the episodes per (trial, policy). Per-sample values: one per
 resampled episode `[E]`. The critic is evaluated on `EPISODE_BATCH` episodes at a time (memory and speed only).
+Weights live in log space (cumulative sums of log-ratios, exponentiated only where they multiply a term), so
+where no cap binds the estimate is the product form up to float rounding. They stay finite through truncation
+of the cumulative weights, as for PDIS (Ionides 2008, "Truncated importance sampling", J. Comput. Graph. Stat.
+17(2); the truncated-weight DR of Jiang & Li 2016, "Doubly robust off-policy value evaluation for reinforcement
+learning", ICML): over hundreds of steps, or with a behavior-cloned β on data that mixes several policies, the
+uncapped weights leave float32.
 Hyperparameters: the FQE critic keywords; `log_ratio_clip` (default None: unclipped, as the reference DR);
-`max_log_weight` (default None: no cap; else a cap on every cumulative log-weight, a number or "ionides",
-truncated importance sampling as in PDIS, which keeps the weights of long horizons inside float32);
-`n_action_samples` (default 2); `resample`.
+`max_log_weight` (a cap on every cumulative log-weight: default "float32", the loosest cap that keeps the estimate
+inside float32, `logged.float32_log_weight_cap` with every row's reward and two critic values bounded by
+max|r| · (1 + 2·`CRITIC_MARGIN`·H); "ionides" (½·log E), a number, or None: no cap, a weight beyond float32 is
+reported as a non-finite value); `n_action_samples` (default 2); `resample`.
 Assumptions: the behavior policy is known (`behavior=(policy, params)`) or behavior-cloned (`bc_kwargs`); both
 policies have normalised densities.
 """
@@ -33,9 +40,12 @@ from stitch_jax.estimators.base import BatchedEstimator, check_inputs, first_non
 from stitch_jax.estimators.fqe import CriticConfig, CriticData, critic_hyperparameters, critic_q, train_critics
 from stitch_jax.estimators.logged import (check_clip, check_max_log_weight, cumulative_log_weights, discounts,
                                          episode_log_prob, log_ratios, logged_episodes, resample_indices,
-                                         resolve_behavior)
+                                         resolve_behavior, weight_diagnostics)
 from stitch_jax.keys import as_prng_key
 
+CRITIC_MARGIN = 4.0
+"""How far beyond the exact bound G_H · max|r| the critic's |Q| may stray in the "float32" weight cap (its output is
+trained towards targets inside that bound, not clipped to it)."""
 EPISODE_BATCH = 25
 """Episodes whose critic values are computed at once (a `lax.map` over batches of them): it bounds the critic's
 intermediates to [trials·P, 25·T, hidden] instead of [trials·P, E·T, hidden]; the values do not depend on it."""
@@ -48,12 +58,14 @@ class DR(BatchedEstimator):
     bad_what = "episode"
 
     def __init__(self, data: CriticData, episodes, behavior_log_prob, target_policy, config: CriticConfig, *,
-                 gamma: float, log_ratio_clip=None, max_log_weight=None, n_action_samples: int = 2,
+                 gamma: float, log_ratio_clip=None, max_log_weight="float32", n_action_samples: int = 2,
                  resample: bool = True):
         self.data, self.episodes, self.behavior_log_prob = data, episodes, behavior_log_prob
         self.target_policy, self.config, self.gamma = target_policy, config, float(gamma)
         self.log_ratio_clip, self.resample = check_clip(log_ratio_clip), bool(resample)
-        self.max_log_weight = check_max_log_weight(max_log_weight, episodes.n_episodes)
+        reward_bound = float(jnp.max(jnp.abs(data.rewards)))
+        term_bound = episodes.mask.shape[1] * reward_bound * (1.0 + 2.0 * CRITIC_MARGIN * config.horizon)
+        self.max_log_weight = check_max_log_weight(max_log_weight, episodes.n_episodes, term_bound)
         if isinstance(n_action_samples, bool) or not isinstance(n_action_samples, (int, np.integer)) \
                 or n_action_samples < 1:
             raise ValueError(f"n_action_samples must be a positive int, got {n_action_samples!r}")
@@ -61,7 +73,7 @@ class DR(BatchedEstimator):
 
     @classmethod
     def fit(cls, transitions, target_policy, key, *, task=None, behavior=None, horizon=None, gamma=None,
-            progress: bool = True, log_ratio_clip=None, max_log_weight=None, n_action_samples: int = 2,
+            progress: bool = True, log_ratio_clip=None, max_log_weight="float32", n_action_samples: int = 2,
             resample: bool = True, bc_kwargs: dict | None = None, **critic_kwargs) -> "DR":
         """Cut the complete episodes at H, evaluate the behavior log-density once (cloning it when `behavior` is
         None, with `key`) and prepare the critic data; critics train in `estimate`."""
@@ -83,6 +95,11 @@ class DR(BatchedEstimator):
 
     def dynamic_args(self):
         return self.gamma
+
+    def weight_diagnostics(self, target_params) -> dict:
+        """Effective sample size and capped fraction of the weights, per target `[P]` (`logged.weight_diagnostics`)."""
+        return weight_diagnostics(self.target_policy, target_params, self.behavior_log_prob, self.episodes,
+                                  self.log_ratio_clip, self.max_log_weight)
 
     def sample_values(self, models, gamma, params, key):
         data, episodes, behavior_log_prob = models

@@ -9,15 +9,23 @@ Jacobians included; each optionally clipped to [lo, hi]) and cumulative weights 
 over the E complete episodes cut at H (T_i = min(L_i, H)). In WPDIS an episode that terminated before t stays
 in the denominator with its weight frozen at termination and reward 0 (the absorbing-state convention, which
 keeps WPDIS consistent when episodes terminate); the reference instead normalises over survivors only (spec §6),
-which conditions on survival. Without termination the two agree. Self-normalisation is done in log space
-(softmax of the cumulative log-weights), so large weights do not overflow; PDIS forms the weights themselves, and
-a weight beyond float32 range (e.g. unclipped ratios over a long horizon) is reported as a non-finite value,
-unless the cumulative log-weights are capped (`max_log_weight`, truncated importance sampling).
+which conditions on survival. Without termination the two agree.
+
+Weights live in log space: w_it is the sum Σ_{k≤t} ℓ_ik, exponentiated only where it multiplies a reward, so
+where no cap binds the estimate is the product form up to float rounding. WPDIS self-normalises per step
+(Precup, Sutton & Singh 2000, "Eligibility traces for off-policy policy evaluation", ICML) as a softmax of the
+cumulative log-weights over the episodes, which is finite for any weights. PDIS, which is not normalised, stays
+finite through truncation of the cumulative weights (Ionides 2008, "Truncated importance sampling", J. Comput.
+Graph. Stat. 17(2)): the per-step clip alone does not bound a product over hundreds of steps (hi = 2 over 768
+steps allows e^1536, and a behavior-cloned β on data that mixes several policies gives ratios far from 1).
 
 Hyperparameters: `log_ratio_clip` — "reference" (default: PDIS (−4, 2), WPDIS (−6, 2), the reference values), a
-pair (lo, hi), or None for the unbiased, unclipped estimators. `max_log_weight` (default None: no cap): a cap on
-every cumulative log-weight Σ_{k≤t} ℓ_ik (`logged.cumulative_log_weights`), a number or "ionides" (½·log E); the
-per-step clip alone does not bound a product over hundreds of steps (hi = 2 over 768 steps allows e^1536).
+pair (lo, hi), or None for the unbiased, unclipped estimators. `max_log_weight`: a cap on every cumulative
+log-weight Σ_{k≤t} ℓ_ik (`logged.cumulative_log_weights`): "auto" (default: "float32" for PDIS, None for WPDIS),
+"float32" (the loosest cap that keeps the estimate inside float32, `logged.float32_log_weight_cap` with the
+largest episode Σ_t |r_it|: it binds only where the uncapped PDIS would be non-finite or within a factor 2E of
+it), "ionides" (½·log E: weights at most √E, the truncation of Ionides 2008), a number, or None (no cap: a
+weight beyond float32 range is reported as a non-finite value).
 `resample` (default True): each (trial, policy) bootstrap-resamples the E episodes with replacement from its key;
 False uses every episode once. Per-sample values: PDIS gives one per resampled episode `[E]`; WPDIS, being
 self-normalised, gives the single estimate `[1]`.
@@ -33,7 +41,7 @@ import jax.numpy as jnp
 from stitch_jax.estimators.base import BatchedEstimator, check_inputs, first_nonfinite, resolve_horizon_gamma
 from stitch_jax.estimators.logged import (check_clip, check_max_log_weight, cumulative_log_weights, discounts,
                                          episode_log_prob, log_ratios, logged_episodes, resample_indices,
-                                         resolve_behavior)
+                                         resolve_behavior, weight_diagnostics)
 from stitch_jax.keys import as_prng_key
 
 
@@ -41,19 +49,24 @@ class _ImportanceSampling(BatchedEstimator):
     """Shared fit and weights of PDIS and WPDIS."""
 
     reference_clip = None
+    auto_max_log_weight = None
+    """What `max_log_weight="auto"` (the default) means for this estimator."""
     bad_what = "episode"
 
     def __init__(self, episodes, behavior_log_prob, target_policy, *, horizon: int, gamma: float,
-                 log_ratio_clip="reference", max_log_weight=None, resample: bool = True):
+                 log_ratio_clip="reference", max_log_weight="auto", resample: bool = True):
         self.episodes, self.behavior_log_prob, self.target_policy = episodes, behavior_log_prob, target_policy
         self.horizon, self.gamma, self.resample = int(horizon), float(gamma), bool(resample)
         reference = isinstance(log_ratio_clip, str) and log_ratio_clip == "reference"
         self.log_ratio_clip = check_clip(self.reference_clip if reference else log_ratio_clip)
-        self.max_log_weight = check_max_log_weight(max_log_weight, episodes.n_episodes)
+        if isinstance(max_log_weight, str) and max_log_weight == "auto":
+            max_log_weight = self.auto_max_log_weight
+        episode_abs_rewards = float(jnp.max(jnp.sum(jnp.abs(episodes.rewards) * episodes.mask, axis=1)))
+        self.max_log_weight = check_max_log_weight(max_log_weight, episodes.n_episodes, episode_abs_rewards)
 
     @classmethod
     def fit(cls, transitions, target_policy, key, *, task=None, behavior=None, horizon=None, gamma=None,
-            progress: bool = True, log_ratio_clip="reference", max_log_weight=None, resample: bool = True,
+            progress: bool = True, log_ratio_clip="reference", max_log_weight="auto", resample: bool = True,
             bc_kwargs: dict | None = None):
         """Cut the complete episodes at H and evaluate the behavior log-density on them once. `key` is used only
         for behavior cloning (when `behavior` is None, with `bc_kwargs`)."""
@@ -74,6 +87,11 @@ class _ImportanceSampling(BatchedEstimator):
     def dynamic_args(self):
         return self.gamma
 
+    def weight_diagnostics(self, target_params) -> dict:
+        """Effective sample size and capped fraction of the weights, per target `[P]` (`logged.weight_diagnostics`)."""
+        return weight_diagnostics(self.target_policy, target_params, self.behavior_log_prob, self.episodes,
+                                  self.log_ratio_clip, self.max_log_weight)
+
     def _resampled_log_weights(self, models, params, key):
         """Cumulative log-weights `[E, T]` (frozen after an episode's last row), rewards and mask, resampled."""
         episodes, behavior_log_prob = models
@@ -88,6 +106,7 @@ class PDIS(_ImportanceSampling):
 
     name = "pdis"
     reference_clip = (-4.0, 2.0)
+    auto_max_log_weight = "float32"
 
     def sample_values(self, models, gamma, params, key):
         log_w, rewards, mask = self._resampled_log_weights(models, params, key)

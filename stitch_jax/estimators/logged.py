@@ -115,25 +115,69 @@ def log_ratios(target_policy, target_params, behavior_log_prob, episodes: Logged
 
 def cumulative_log_weights(log_ratio: jax.Array, max_log_weight) -> jax.Array:
     """Cumulative log-weights Σ_{k≤t} ℓ_k along axis 1 of `log_ratio [E, T]`, capped at `max_log_weight` (None: not
-    capped). The cap is truncated importance sampling (Ionides 2008, J. Comput. Graph. Stat. 17(2)): weights above
-    e^max are set to e^max, which trades a bias towards the behavior for finite variance and keeps weights inside
-    float32 on long horizons."""
+    capped). The weights stay in log space: a product of T ratios is this sum, exponentiated only where it is used.
+    The cap is truncated importance sampling (Ionides 2008, J. Comput. Graph. Stat. 17(2); Bottou et al. 2013,
+    JMLR 14, clip weights at a constant): weights above e^max are set to e^max, which trades a bias towards the
+    behavior for finite variance and keeps weights inside float32 on long horizons."""
     log_w = jnp.cumsum(log_ratio, axis=1)
     return log_w if max_log_weight is None else jnp.minimum(log_w, max_log_weight)
 
 
-def check_max_log_weight(max_log_weight, n_episodes: int):
+FLOAT32_LOG_MAX = float(np.log(np.finfo(np.float32).max))
+
+
+def float32_log_weight_cap(n_episodes: int, term_bound: float) -> float:
+    """The largest cap C on the cumulative log-weights for which E episodes' weighted sums stay inside float32:
+    with each episode's unweighted terms summing to at most `term_bound` in absolute value and every weight at most
+    e^C, the sum over E episodes is at most E · term_bound · e^C ≤ float32 max / 2, so
+    C = log(float32 max / 2) − log E − log max(term_bound, 1) (the floor keeps every weight itself finite, so that
+    a weight times a zero term is 0, not NaN). A cap this high binds only where the uncapped weights would put the
+    estimate within a factor 2E of float32's limit (or beyond it, as over hundreds of steps)."""
+    return FLOAT32_LOG_MAX - float(np.log(2.0 * n_episodes)) - float(np.log(max(float(term_bound), 1.0)))
+
+
+def check_max_log_weight(max_log_weight, n_episodes: int, term_bound: float):
     """`max_log_weight` as None, a finite float ≤ 80 (e^80 ≈ 5.5e34 leaves float32 room, 3.4e38, for an episode's
-    Σ|r_t| up to ~6000), or "ionides": ½·log E for E episodes, i.e. weights truncated at √E times the unit mean
-    weight (Ionides 2008); ValueError otherwise."""
+    Σ|r_t| up to ~6000), "ionides": ½·log E for E episodes, i.e. weights truncated at √E times the unit mean
+    weight (Ionides 2008), or "float32": `float32_log_weight_cap(E, term_bound)`, the loosest cap that keeps the
+    estimate finite; ValueError otherwise."""
     if max_log_weight is None:
         return None
     if isinstance(max_log_weight, str) and max_log_weight == "ionides":
         return 0.5 * float(np.log(n_episodes))
+    if isinstance(max_log_weight, str) and max_log_weight == "float32":
+        return float32_log_weight_cap(n_episodes, term_bound)
     if isinstance(max_log_weight, bool) or not isinstance(max_log_weight, (int, float)) \
             or not -np.inf < float(max_log_weight) <= 80.0:
-        raise ValueError(f"max_log_weight must be None, \"ionides\" or a finite number <= 80, got {max_log_weight!r}")
+        raise ValueError(f"max_log_weight must be None, \"ionides\", \"float32\" or a finite number <= 80, got "
+                         f"{max_log_weight!r}")
     return float(max_log_weight)
+
+
+def weight_diagnostics(target_policy, target_params, behavior_log_prob, episodes: LoggedEpisodes, clip,
+                       max_log_weight) -> dict:
+    """How far importance weights can be trusted, per stacked target policy `[P]` (numpy):
+
+    - `ess`: the effective sample size (Σ_i w_i)² / Σ_i w_i² of the E episodes' final cumulative weights (Kong
+      1992; Owen 2013, "Monte Carlo theory, methods and examples", §9.3), computed in log space: E when every
+      weight is equal, 1 when one episode carries all the weight;
+    - `capped_fraction`: the fraction of logged rows whose cumulative log-weight exceeds `max_log_weight`, i.e.
+      where truncation changed the weight (0 without a cap).
+    """
+    def one(params):
+        log_ratio = log_ratios(target_policy, params, behavior_log_prob, episodes, clip)
+        log_w = jnp.cumsum(log_ratio, axis=1)
+        final = log_w[:, -1]  # the cumulative weight is frozen after each episode's last row
+        if max_log_weight is None:
+            capped = jnp.zeros(())
+        else:
+            final = jnp.minimum(final, max_log_weight)
+            capped = jnp.sum((log_w > max_log_weight) * episodes.mask) / jnp.sum(episodes.mask)
+        ess = jnp.exp(2.0 * jax.nn.logsumexp(final) - jax.nn.logsumexp(2.0 * final))
+        return ess, capped
+
+    ess, capped = jax.device_get(jax.lax.map(one, target_params))
+    return {"ess": np.asarray(ess, np.float64), "capped_fraction": np.asarray(capped, np.float64)}
 
 
 def check_clip(clip):

@@ -52,6 +52,31 @@ def gaussian_entropy(log_std) -> jax.Array:
     return jnp.sum(log_std + 0.5 * (1.0 + LOG_2PI), axis=-1)
 
 
+def squashed_gaussian_log_prob(mean, log_std, act, squash: str | None) -> jax.Array:
+    """log π(a|s) of N(mean, diag exp(log_std)²), squashed by tanh when `squash == "tanh"`; all `[..., A]` -> `[...]`.
+
+    tanh squash: a is clipped to ±(1−1e-6), u = atanh(a) and
+    log π(a|s) = Σ_d [log N(u_d; μ_d, σ_d) − log(1 − a_d²)], where the Jacobian term is evaluated as
+    log1p(−a) + log1p(a) (= log(1 − a²) without the cancellation of 1 − a² near |a| = 1), and
+    atanh(a) = ½(log1p(a) − log1p(−a)). With the clip the log-density stays finite at a = ±1 (and its
+    gradient w.r.t. a is zero outside the clip range).
+    """
+    if squash == "tanh":
+        a = jnp.clip(act, -ACTION_CLIP, ACTION_CLIP)
+        log1p_pos, log1p_neg = jnp.log1p(a), jnp.log1p(-a)
+        u = 0.5 * (log1p_pos - log1p_neg)
+        log_jac = log1p_pos + log1p_neg
+    else:
+        u, log_jac = act, 0.0
+    return gaussian_log_density(u, mean, log_std, log_jac)
+
+
+def squashed_gaussian_sample(mean, log_std, key: jax.Array, squash: str | None) -> jax.Array:
+    """One draw `[..., A]` of N(mean, diag exp(log_std)²), passed through tanh when `squash == "tanh"`."""
+    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, jnp.float32)
+    return jnp.tanh(u) if squash == "tanh" else u
+
+
 @register_static
 @dataclasses.dataclass(frozen=True)
 class GaussianPolicy(StackedParams):
@@ -113,30 +138,16 @@ class GaussianPolicy(StackedParams):
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
     def log_prob(self, params: dict, obs, act) -> jax.Array:
-        """log π(a|s) summed over action dims; obs `[..., S]`, act `[..., A]` (broadcast) -> `[...]`.
-
-        tanh squash: a is clipped to ±(1−1e-6), u = atanh(a) and
-        log π(a|s) = Σ_d [log N(u_d; μ_d, σ_d) − log(1 − a_d²)], where the Jacobian term is evaluated as
-        log1p(−a) + log1p(a) (= log(1 − a²) without the cancellation of 1 − a² near |a| = 1), and
-        atanh(a) = ½(log1p(a) − log1p(−a)). With the clip the log-density stays finite at a = ±1 (and its
-        gradient w.r.t. a is zero outside the clip range).
-        """
+        """log π(a|s) summed over action dims; obs `[..., S]`, act `[..., A]` (broadcast) -> `[...]`
+        (`squashed_gaussian_log_prob` of the head's mean and log-std)."""
         act = check_last_dim(act, self.act_dim, "act")
         mean, log_std = self.apply(params, obs)
-        if self.squash == "tanh":
-            a = jnp.clip(act, -ACTION_CLIP, ACTION_CLIP)
-            log1p_pos, log1p_neg = jnp.log1p(a), jnp.log1p(-a)
-            u = 0.5 * (log1p_pos - log1p_neg)
-            log_jac = log1p_pos + log1p_neg
-        else:
-            u, log_jac = act, 0.0
-        return gaussian_log_density(u, mean, log_std, log_jac)
+        return squashed_gaussian_log_prob(mean, log_std, act, self.squash)
 
     def sample(self, params: dict, obs, key: jax.Array) -> jax.Array:
         """One action per row of obs `[..., S]` -> `[..., A]` (in [-1, 1] when squashed)."""
         mean, log_std = self.apply(params, obs)
-        u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, jnp.float32)
-        return jnp.tanh(u) if self.squash == "tanh" else u
+        return squashed_gaussian_sample(mean, log_std, key, self.squash)
 
     def mean_action(self, params: dict, obs) -> jax.Array:
         """Deterministic action `[..., A]`: tanh(μ(s)) if squashed, else μ(s)."""
