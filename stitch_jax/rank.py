@@ -376,11 +376,10 @@ def results_markdown(state: dict) -> str:
     lines = [f"# Policy ranking: {source}", "",
              f"{len(state['policies'])} policies, {state['data']['n_transitions']} transitions in "
              f"{state['data']['n_episodes']} episodes, horizon {state['horizon']}, γ = {state['gamma']}, initial "
-             f"states from the {state['initial_states']}, behavior policy: {state['behavior'] or 'not used'}. Values "
-             f"are the "
-             f"mean ± standard error over {state['trials']} trials, which differ only by key (model initialisation "
-             f"and minibatches, bootstrap resamples of the episodes, sampled rollouts); each estimator's best policy "
-             f"is in bold.", ""]
+             f"states from the {state['initial_states']}, behavior policy: {state['behavior'] or 'not used'}. "
+             f"Values are the mean ± standard error over {state['trials']} trials, which differ only by key (model "
+             f"initialisation and minibatches, bootstrap resamples of the episodes, sampled rollouts); each "
+             f"estimator's best policy is in bold.", ""]
     if not records:
         lines.append("(no estimator has finished yet)")
     else:

@@ -162,7 +162,9 @@ def weight_diagnostics(target_policy, target_params, behavior_log_prob, episodes
       1992; Owen 2013, "Monte Carlo theory, methods and examples", §9.3), computed in log space: E when every
       weight is equal, 1 when one episode carries all the weight;
     - `capped_fraction`: the fraction of logged rows whose cumulative log-weight exceeds `max_log_weight`, i.e.
-      where truncation changed the weight (0 without a cap).
+      where truncation changed the weight (0 without a cap);
+    - `max_log_weight`: the largest cumulative log-weight before the cap (above `FLOAT32_LOG_MAX`, ≈ 88.7, that
+      weight is not a float32 number).
     """
     def one(params):
         log_ratio = log_ratios(target_policy, params, behavior_log_prob, episodes, clip)
@@ -174,10 +176,11 @@ def weight_diagnostics(target_policy, target_params, behavior_log_prob, episodes
             final = jnp.minimum(final, max_log_weight)
             capped = jnp.sum((log_w > max_log_weight) * episodes.mask) / jnp.sum(episodes.mask)
         ess = jnp.exp(2.0 * jax.nn.logsumexp(final) - jax.nn.logsumexp(2.0 * final))
-        return ess, capped
+        return ess, capped, jnp.max(log_w)
 
-    ess, capped = jax.device_get(jax.lax.map(one, target_params))
-    return {"ess": np.asarray(ess, np.float64), "capped_fraction": np.asarray(capped, np.float64)}
+    found = jax.device_get(jax.lax.map(one, target_params))
+    return {key: np.asarray(value, np.float64) for key, value in zip(("ess", "capped_fraction", "max_log_weight"),
+                                                                       found)}
 
 
 def check_clip(clip):
