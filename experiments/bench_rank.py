@@ -11,6 +11,7 @@ the median is reported. Writes JSON (`--out`) and prints a Markdown table.
 
 import argparse
 import json
+import os
 import pathlib
 import statistics
 import time
@@ -43,6 +44,7 @@ def main():
     parser.add_argument("--sizes", default="10,100", help="numbers of candidate policies (multiples of 10)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--trials", type=int, default=1)
+    parser.add_argument("--fit", default="{}", help='JSON {estimator: fit keywords}, e.g. \'{"fqe": {"steps": 200}}\'')
     parser.add_argument("--out", default="runs/benchmarks/rank.json")
     args = parser.parse_args()
     suite = load_suite("pendulum")
@@ -52,7 +54,8 @@ def main():
     horizon, gamma = suite.oracle["horizon"], suite.oracle["gamma"]
     behavior = None
     results = {"device": runner.device(), "versions": runner.versions(), "n_transitions": len(data),
-               "horizon": horizon, "trials": args.trials, "repeats": args.repeats, "estimators": {}}
+               "horizon": horizon, "trials": args.trials, "repeats": args.repeats, "fit": json.loads(args.fit),
+               "load_average": list(os.getloadavg()), "estimators": {}}
     for name in args.estimators.split(","):
         cls = runner.resolve_estimator(name)
         started = time.perf_counter()
@@ -60,7 +63,7 @@ def main():
             behavior = fit_behavior_cloning(data, jax.random.PRNGKey(1), progress=False)
             results["behavior_fit_s"] = time.perf_counter() - started
             started = time.perf_counter()
-        settings = rank.FIT_DEFAULTS.get(name, {})
+        settings = {**rank.FIT_DEFAULTS.get(name, {}), **json.loads(args.fit).get(name, {})}
         kwargs, _ = runner.fit_keywords(name, settings, data, 0, pathlib.Path("runs/bench_rank") / name, False)
         kwargs = {**runner._horizon_keywords(cls, {"horizon": horizon, "gamma": gamma}, kwargs), **kwargs}
         estimator = cls.fit(data, suite.policy, runner.estimator_key(0, name, "fit"), task=None,
@@ -79,6 +82,7 @@ def main():
             record[str(P)] = {"compile_s": compile_s, "estimate_s": times, "median_s": statistics.median(times)}
             print(f"{name} P={P}: compile {compile_s:.1f} s, estimate median {statistics.median(times):.2f} s "
                   f"({', '.join(f'{t:.2f}' for t in times)})", flush=True)
+        record["load_average_after"] = list(os.getloadavg())
         results["estimators"][name] = record
         out = pathlib.Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)

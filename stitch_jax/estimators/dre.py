@@ -19,7 +19,9 @@ the flow. The value is then the oracle's H-step quantity
 
     V̂ = Σ_{t<H} γᵗ E_D[w_t(x) r] = Γ_H · E_{t ~ γᵗ/Γ_H, x ~ D}[w_t(x) r],   Γ_H = Σ_{t<H} γᵗ,
 
-estimated from `n_value` (t, transition) pairs drawn with the key (the per-sample values `[n_value]`).
+estimated from `n_value` (t, transition) pairs drawn with the key (the per-sample values `[n_value]`). The
+weights are the network's softplus outputs, not products of per-step policy ratios, so unlike PDIS and DR they
+need no log space or truncation to stay finite over long horizons or on data that mixes several policies.
 
 Kernel: k(x, y) = exp(−‖x − y‖₂ / bandwidth) on normalised x = (s, a) (the reference's Laplacian-type kernel on
 the unsquared distance; the reference uses raw inputs with a per-env scale); bandwidth = the median pairwise
