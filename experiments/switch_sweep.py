@@ -36,9 +36,11 @@ def parse_setting(text: str) -> tuple:
 
 
 def first_table_rows(markdown: str) -> list:
-    """The body rows (header and rule dropped) of the first markdown table in `markdown`."""
+    """The body rows (header and rule dropped) of the first markdown table in `markdown`; none without a table."""
     lines = markdown.splitlines()
-    start = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    start = next((i for i, line in enumerate(lines) if line.startswith("|")), None)
+    if start is None:
+        return []
     end = next((i for i in range(start, len(lines)) if not lines[i].startswith("|")), len(lines))
     return lines[start + 2:end]
 
@@ -131,8 +133,11 @@ def main(argv=None):
                                   strict=args.estimators is not None, progress=not args.no_progress)
         except Exception as err:  # one setting's failure (e.g. a refused combination) does not stop the others
             rows = [f"| FAILED: {type(err).__name__}: {str(err).splitlines()[0]} |"]
-        else:
-            rows = first_table_rows((out / name / "results.md").read_text())
+        else:  # a run that records failures (keep_going) instead of raising has a FAILED row per estimator
+            results = out / name / runner.RESULTS_JSON
+            failed = json.loads(results.read_text()).get("failed", {}) if results.is_file() else {}
+            rows = first_table_rows((out / name / "results.md").read_text()) + [
+                f"| {estimator} FAILED: {message.splitlines()[0]} |" for estimator, message in failed.items()]
         with open(out / "sweep.md", "a") as f:
             for row in rows:
                 print(f"| {name} {row[2:]}", file=f)

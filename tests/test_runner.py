@@ -631,3 +631,25 @@ def test_switch_sweep_data_cache_saves_the_dataset_once_and_loads_it_after(tmp_p
     assert made == [1]
     np.testing.assert_array_equal(seen[1].rewards, data.rewards)
     np.testing.assert_array_equal(seen[1].terminals, data.terminals)
+
+
+def test_switch_sweep_gives_a_kept_going_failure_its_row(tmp_path, monkeypatch):
+    """A setting whose run records a failure (keep_going) instead of raising leaves a results.md without a table:
+    its sweep row says FAILED with the recorded message, and the next setting runs."""
+    sweep = _load_switch_sweep()
+
+    def fake_run(config, run_dir, **kwargs):
+        run_dir = pathlib.Path(run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if config["seed"] == 2:
+            (run_dir / "results.md").write_text("# results\n\n(no estimator has finished yet)\n")
+            (run_dir / "results.json").write_text(json.dumps({"failed": {"stitch": "FileNotFoundError: no such\nx"}}))
+        else:
+            _write_one_row(run_dir)
+
+    monkeypatch.setattr(sweep.runner, "run_evaluation", fake_run)
+    monkeypatch.setattr(type(SUITE), "dataset", lambda self, n=None, key=None: None)
+    sweep.main(["--task", "pendulum", "--estimators", "stitch", "--no-progress", "--out", str(tmp_path),
+                "--setting", "bad|seed=2", "--setting", "good|seed=3"])
+    rows = (tmp_path / "sweep.md").read_text().splitlines()
+    assert rows == ["| bad stitch FAILED: FileNotFoundError: no such |", "| good stitch | 1 |"]
