@@ -41,7 +41,7 @@ import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from stitch_jax import paths, runner  # noqa: E402
+from stitch_jax import runner  # noqa: E402
 
 ORACLE_ROLLOUTS = 200
 TERMINATION_ROLLOUTS = 100
@@ -72,46 +72,29 @@ def _save(path: pathlib.Path, data) -> None:
 
 
 def _row(m) -> str:
-    return " | ".join(runner._fmt(m[k]) for k in ("log_rmse", "spearman", "regret_at_1"))
+    return " | ".join(runner.format_stat(m[k]) for k in ("log_rmse", "spearman", "regret_at_1"))
 
 
 def fit_as_in_eval(name, config, suite, data, work):
     """Estimator `name` fitted exactly as the eval phase fits it, its denoiser (trained, reused by name, or still to
-    train) resolved in the eval run directory WORK/eval, as the runner does."""
-    cls = runner.estimator_classes()[name]
-    kwargs, _ = runner.fit_keywords(name, config["fit"].get(name, {}), data, config["seed"], work / "eval" / name,
-                                    False)
-    kwargs = {**runner._horizon_keywords(cls, suite.oracle, kwargs), **kwargs}
-    return cls.fit(data, suite.policy, runner.estimator_key(config["seed"], name, "fit"), task=suite.task,
-                   behavior=(suite.policy, suite.behavior_params), progress=False, **kwargs)
+    train) resolved in the eval run directory WORK/eval."""
+    return runner.build_estimator(name, config, suite, data, work / "eval" / name)[0]
 
 
 def stitch_denoiser(config, data, work: pathlib.Path):
     """(DiffusionConfig, key, run dir) of the eval config's STITCH denoiser, exactly as the runner trains it."""
-    from stitch_jax.diffusion.config import DiffusionConfig
-
-    settings = config["fit"]["stitch"]
-    raw = json.loads(paths.resolve(settings["diffusion"]).read_text())
-    raw.pop("task", None)
-    raw.pop("data", None)
-    raw.update(settings.get("diffusion_overrides") or {})
-    return (DiffusionConfig.from_dict(raw), runner.estimator_key(config["seed"], "stitch", "denoiser"),
-            work / "eval" / "stitch" / "denoiser")
+    settings = config.fit["stitch"]
+    return (runner.diffusion_config(settings["diffusion"], settings.get("diffusion_overrides")),
+            runner.estimator_key(config.seed, "stitch", "denoiser"), work / "eval" / "stitch" / "denoiser")
 
 
 def fitted_stitch(config, suite, data, diffusion, reward=None, **changes):
-    """StitchOPE with the eval config's settings (reward fitted with the runner's key unless given) and `changes`."""
-    from stitch_jax.estimators.stitch import StitchOPE
-
-    kwargs, _ = runner.fit_keywords("stitch", {k: v for k, v in config["fit"]["stitch"].items()
-                                               if k not in ("diffusion", "diffusion_overrides")},
-                                    data, config["seed"], pathlib.Path("/nonexistent"), False)
-    kwargs.update(T_gen=suite.oracle["horizon"], gamma=suite.oracle["gamma"])
+    """StitchOPE with the eval config's settings on the denoiser `diffusion` (reward fitted with the runner's key
+    unless given) and `changes`."""
     if reward is not None:
-        kwargs["reward"] = reward
-    kwargs.update(changes)
-    return StitchOPE.fit(data, suite.policy, runner.estimator_key(config["seed"], "stitch", "fit"), diffusion=diffusion,
-                         task=suite.task, behavior=(suite.policy, suite.behavior_params), progress=False, **kwargs)
+        changes["reward"] = reward
+    return runner.build_estimator("stitch", config, suite, data, pathlib.Path("/nonexistent"), diffusion=diffusion,
+                                  **changes)[0]
 
 
 def phase_curve(args, config, suite, data, work, out, deadline):
@@ -136,7 +119,7 @@ def phase_curve(args, config, suite, data, work, out, deadline):
         if reward is None:
             reward = fitted_stitch(config, suite, data, model).reward
         est = fitted_stitch(config, suite, data, model, reward=reward)
-        result = evaluate(est, suite, runner.estimator_key(config["seed"], "stitch", "estimate"), args.curve_trials)
+        result = evaluate(est, suite, runner.estimator_key(config.seed, "stitch", "estimate"), args.curve_trials)
         log = [json.loads(line) for line in (run_dir / LOG_FILE).read_text().splitlines()] \
             if (run_dir / LOG_FILE).exists() else []
         losses = [r["loss"] for r in log if r["step"] <= stop][-5:]
@@ -228,7 +211,7 @@ def phase_ablations(args, config, suite, data, work, out, deadline):
     store = _store(store_path)
     _, _, run_dir = stitch_denoiser(config, data, work)
     model = load_trained_diffusion(run_dir)
-    key = runner.estimator_key(config["seed"], "stitch", "estimate")
+    key = runner.estimator_key(config.seed, "stitch", "estimate")
     base = fitted_stitch(config, suite, data, model)
     if suite.task.true_reward is not None:
         other_name, other = "true reward", TrueReward(suite.task.true_reward)
@@ -247,14 +230,13 @@ def phase_ablations(args, config, suite, data, work, out, deadline):
         if name in store["stitch"]:
             continue
         deadline.check(40, f"ablation {name}")
-        result = evaluate(base.replace(**change), suite, key, config["trials"])
+        result = evaluate(base.replace(**change), suite, key, config.trials)
         store["stitch"][name] = {k: result[k] for k in ("estimates", "estimate_s", "compile_s")}
         store["stitch"][name]["metrics"] = {k: result["metrics"][k] for k in ("log_rmse", "spearman", "regret_at_1")}
         _save(store_path, store)
         print(f"[ablation] {name}: {_row(result['metrics'])}", flush=True)
 
     store.setdefault("horizons", {})
-    classes = runner.estimator_classes()
     for horizon in args.horizons:
         entry = store["horizons"].setdefault(str(horizon), {})
         if "oracle" not in entry:
@@ -269,8 +251,8 @@ def phase_ablations(args, config, suite, data, work, out, deadline):
             if name in entry:
                 continue
             deadline.check(60, f"{name} at H={horizon}")
-            record, _ = runner._run_one(name, classes[name], config["fit"].get(name, {}), config, h_suite, data,
-                                        work / "eval", False, print, f"[H={horizon}] {name}")
+            record, _ = runner.run_estimator(name, config, h_suite, data, work / "eval", log=print,
+                                             tag=f"[H={horizon}] {name}")
             entry[name] = {k: record[k] for k in ("estimates", "fit_s", "compile_s", "estimate_s")}
             entry[name]["metrics"] = {k: record["metrics"][k] for k in ("log_rmse", "spearman", "regret_at_1")}
             _save(store_path, store)
@@ -333,8 +315,8 @@ def phase_consistency(args, config, suite, data, work, out, deadline):
         _save(store_path, store)
     _, _, run_dir = stitch_denoiser(config, data, work)
     model = load_trained_diffusion(run_dir)
-    key = runner.estimator_key(config["seed"], "consistency", "estimate")
-    trials = config["trials"]
+    key = runner.estimator_key(config.seed, "consistency", "estimate")
+    trials = config.trials
     store.setdefault("estimators", {})
     builders = {"stitch (guided)": lambda: fitted_stitch(config, suite, data, model),
                 "stitch (unguided)": lambda: fitted_stitch(config, suite, data, model,
@@ -407,17 +389,15 @@ def main(argv=None):
     from stitch_jax.suites.load import load_suite
 
     deadline = Deadline(args.deadline_s)
-    config = runner.load_config(args.config or f"experiments/configs/eval/{args.task}.json")
-    for kv in args.overrides:
-        k, v = kv.split("=", 1)
-        config = runner.apply_override(config, k, v)
+    config = (runner.EvalConfig.load(args.config) if args.config else runner.EvalConfig.for_task(args.task))
+    config = config.with_overrides(args.overrides)
     phases = (args.phases.split(",") if args.phases else
               (list(PHASES) if args.task == "hopper" else ["curve", "eval"]))
     work = pathlib.Path(args.work or f"runs/benchmark/{args.task}")
     out = pathlib.Path(args.out or f"experiments/results/{args.task}")
     work.mkdir(parents=True, exist_ok=True)
     out.mkdir(parents=True, exist_ok=True)
-    suite = load_suite(config["task"], config["suite_root"])
+    suite = load_suite(config.task, config.suite_root)
     started = time.perf_counter()
     data = runner.config_dataset(suite, config)
     print(f"[benchmark] {args.task} on {jax.devices()[0].device_kind}: {len(data)} transitions "

@@ -51,7 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stitch_jax import paths, runner
+from stitch_jax import runner
 from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.stitching import discounted_returns, stitch
 from stitch_jax.envs.mjx_tasks import termination_clauses
@@ -320,41 +320,31 @@ def mean_action_values(est, suite, key):
 
 
 # ---------------------------------------------------------------------------------------------- the run
-def build_estimator(config, data, suite, work_dir, progress):
-    """StitchOPE from `config["fit"]["stitch"]` as the runner builds it (`fit_keywords`, oracle horizon / γ)."""
-    from stitch_jax.estimators.stitch import StitchOPE
-
-    settings = config["fit"].get("stitch", {})
-    kwargs, _ = runner.fit_keywords("stitch", settings, data, config["seed"], pathlib.Path(work_dir), progress)
-    kwargs = {**runner._horizon_keywords(StitchOPE, suite.oracle, kwargs), **kwargs}
-    return StitchOPE.fit(data, suite.policy, runner.estimator_key(config["seed"], "stitch", "fit"), task=suite.task,
-                         behavior=(suite.policy, suite.behavior_params), progress=progress, **kwargs)
-
-
 def diagnose(config, out, *, work_dir, n_real=None, progress=True, log=print) -> dict:
-    """Run the diagnosis of `config` (an eval config with fit.stitch) and write it to `out`; returns the summary."""
+    """Run the diagnosis of `config` (an EvalConfig with fit.stitch) and write it to `out`; returns the summary.
+    The denoiser trained here goes to `work_dir/denoiser`."""
     from stitch_jax.envs.rollout import rollout_trajectories
     from stitch_jax.suites.load import load_suite
 
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    suite = load_suite(config["task"], config["suite_root"])
+    suite = load_suite(config.task, config.suite_root)
     data = runner.config_dataset(suite, config)
     started = time.perf_counter()
-    est = build_estimator(config, data, suite, work_dir, progress)
+    est, _ = runner.build_estimator("stitch", config, suite, data, work_dir, progress=progress)
     log(f"[diagnose] fitted StitchOPE in {time.perf_counter() - started:.1f} s")
-    key = runner.estimator_key(config["seed"], "stitch", "estimate")
+    key = runner.estimator_key(config.seed, "stitch", "estimate")
     started = time.perf_counter()
     gen = jax.device_get(traced_program(est)(suite.target_params, key))
     gen_s = time.perf_counter() - started
     log(f"[diagnose] traced rollouts of {suite.n_targets} targets in {gen_s:.1f} s")
     n_real = est.n_samples if n_real is None else int(n_real)
     real = jax.device_get(rollout_trajectories(suite.task, suite.policy, suite.target_params,
-                                               runner.estimator_key(config["seed"], "stitch", "figures"), n_real,
+                                               runner.estimator_key(config.seed, "stitch", "figures"), n_real,
                                                horizon=est.T_gen))
     behavior_params = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], suite.behavior_params)
     behavior_real = jax.device_get(rollout_trajectories(suite.task, suite.policy, behavior_params,
-                                                        runner.estimator_key(config["seed"], "stitch", "figures"),
+                                                        runner.estimator_key(config.seed, "stitch", "figures"),
                                                         n_real, horizon=est.T_gen))
     obs_std = np.maximum(data.observations.std(0), 1e-6)
     P = suite.n_targets
@@ -376,13 +366,13 @@ def diagnose(config, out, *, work_dir, n_real=None, progress=True, log=print) ->
         r["self_consistency_error"] = float(np.nanmean(replay["generated"][p][1:]))
     summary["replay_error_behavior"] = float(replay["behavior"][1:].mean())
     summary["replay_error_rows"] = {k: v.tolist() for k, v in replay.items()}
-    summary["settings"] = {"config": config, "n_samples": est.n_samples, "n_real": n_real, "T_gen": est.T_gen,
-                           "gamma": est.gamma, "generate_s": gen_s,
+    summary["settings"] = {"config": config.to_dict(), "n_samples": est.n_samples, "n_real": n_real,
+                           "T_gen": est.T_gen, "gamma": est.gamma, "generate_s": gen_s,
                            "guidance": {f.name: getattr(est.guidance, f.name)
                                         for f in dataclasses.fields(est.guidance)},
                            "denoiser": {"horizon": est.diffusion.config.horizon,
                                         "n_diffusion_steps": est.diffusion.config.n_diffusion_steps}}
-    write(out, summary, gen, real, suite, est, config["figures"]["rollout_dims"])
+    write(out, summary, gen, real, suite, est, list(config.figures.rollout_dims))
     return summary
 
 
@@ -735,18 +725,14 @@ def parse_args(argv):
     return parser.parse_args(argv)
 
 
-def config_from_args(args) -> dict:
-    from stitch_jax.cli import parse_assignment
-
-    path = args.config or paths.EVAL_CONFIGS / f"{args.task}.json"
-    config = runner.load_config(paths.resolve(path))
-    if config["task"] != args.task:
-        raise SystemExit(f"{path} is the eval config of task {config['task']!r}, not --task {args.task!r}")
-    for text in args.overrides:
-        config = runner.apply_override(config, *parse_assignment(text))
+def config_from_args(args) -> "runner.EvalConfig":
+    config = runner.EvalConfig.load(args.config) if args.config else runner.EvalConfig.for_task(args.task)
+    if config.task != args.task:
+        raise SystemExit(f"{args.config} is the eval config of task {config.task!r}, not --task {args.task!r}")
+    config = config.with_overrides(args.overrides)
     if args.denoiser:
-        config["fit"]["stitch"] = {k: v for k, v in config["fit"]["stitch"].items() if k != "diffusion_overrides"}
-        config["fit"]["stitch"]["diffusion"] = args.denoiser
+        stitch = {k: v for k, v in config.fit["stitch"].items() if k != "diffusion_overrides"}
+        config = config.replace(fit={**config.fit, "stitch": {**stitch, "diffusion": args.denoiser}})
     return config
 
 

@@ -29,7 +29,6 @@ import jax
 from stitch_jax import cli, runner
 from stitch_jax.diffusion.sampler import SamplerConfig
 from stitch_jax.estimators.base import evaluate
-from stitch_jax.estimators.stitch import StitchOPE
 from stitch_jax.suites.load import load_suite
 
 
@@ -67,22 +66,19 @@ def main(argv=None):
     config = cli.eval_config_from_args(args)
     out = pathlib.Path(args.out or f"runs/sampler_sweep/{args.task}")
     out.mkdir(parents=True, exist_ok=True)
-    suite = load_suite(config["task"], config["suite_root"])
+    suite = load_suite(config.task, config.suite_root)
     data = runner.config_dataset(suite, config)
-    seed, trials, settings = config["seed"], config["trials"], dict(config["fit"].get("stitch", {}))
-    kwargs, info = runner.fit_keywords("stitch", settings, data, seed, out / "stitch", not args.no_progress)
-    kwargs = {"T_gen": suite.oracle["horizon"], "gamma": suite.oracle["gamma"], **kwargs}
-    meta = dict(device=runner.device(), versions=runner.versions(), argv=sys.argv[1:], config=config,
+    seed, trials = config.seed, config.trials
+    fitted, info = runner.build_estimator("stitch", config, suite, data, out / "stitch", progress=not args.no_progress)
+    meta = dict(device=runner.device(), versions=runner.versions(), argv=sys.argv[1:], config=config.to_dict(),
                 denoiser=info.get("denoiser"), date=time.strftime("%Y-%m-%d"))
-    fitted = StitchOPE.fit(data, suite.policy, runner.estimator_key(seed, "stitch", "fit"), task=suite.task,
-                           behavior=(suite.policy, suite.behavior_params), progress=False, **kwargs)
     rows = []
     for label, fields in samplers:
         sampler = fitted.sampler.replace(**fields)
         sampler.n_steps(fitted.diffusion.config.n_diffusion_steps)
         est = fitted.replace(sampler=sampler)
         key = runner.estimator_key(seed, "stitch", "estimate")
-        result = evaluate(est, suite, key, trials, top_k=config["top_k"])
+        result = evaluate(est, suite, key, trials, top_k=config.top_k)
         runs, cpu = [], []
         for _ in range(args.repeats):
             started, cpu_started = time.perf_counter(), time.process_time()
@@ -97,7 +93,7 @@ def main(argv=None):
         (out / "sampler_sweep.json").write_text(json.dumps(dict(meta=meta, oracle=result["oracle"], results=rows),
                                                            indent=1))
         print(f"{label}: {markdown(rows[-1:]).splitlines()[-1]}", flush=True)
-    print(f"\n{meta['device']['device']} ({meta['device']['backend']}), {config['task']}, {trials} trials\n")
+    print(f"\n{meta['device']['device']} ({meta['device']['backend']}), {config.task}, {trials} trials\n")
     print(markdown(rows))
 
 

@@ -42,22 +42,23 @@ def first_table_rows(markdown: str) -> list:
     return lines[start + 2:end]
 
 
-def shared_denoiser(config: dict, trainer: dict, trainer_dir: pathlib.Path) -> dict:
+def shared_denoiser(config: runner.EvalConfig, trainer: runner.EvalConfig,
+                    trainer_dir: pathlib.Path) -> runner.EvalConfig:
     """`config` loading the STITCH-OPE denoiser trained by the `trainer` setting's run in `trainer_dir`, when both
     train the same one (`denoiser_identity`) and the trainer trains it (its diffusion is a config file, not an
     already trained run directory); else `config` unchanged."""
-    mine = config["fit"].get("stitch", {})
+    mine = config.fit.get("stitch", {})
     if denoiser_identity(config) != denoiser_identity(trainer) or "diffusion" not in mine \
             or not paths.resolve(mine["diffusion"]).is_file():
         return config
     stitch = {**mine, "diffusion": str(trainer_dir / "stitch" / "denoiser"), "diffusion_overrides": {}}
-    return {**config, "fit": {**config["fit"], "stitch": stitch}}
+    return config.replace(fit={**config.fit, "stitch": stitch})
 
 
-def denoiser_identity(config: dict) -> str:
+def denoiser_identity(config: runner.EvalConfig) -> str:
     """What decides a setting's trained STITCH-OPE denoiser: its seed, diffusion and diffusion_overrides (JSON)."""
-    stitch = config["fit"].get("stitch", {})
-    return json.dumps([config["seed"], stitch.get("diffusion"), stitch.get("diffusion_overrides")], sort_keys=True)
+    stitch = config.fit.get("stitch", {})
+    return json.dumps([config.seed, stitch.get("diffusion"), stitch.get("diffusion_overrides")], sort_keys=True)
 
 
 def parse_args(argv=None):
@@ -80,15 +81,15 @@ def main(argv=None):
     for name, assignments in args.settings:
         config = common
         for key, text in assignments:
-            config = runner.apply_override(config, key, text)
+            config = config.override(key, text)
         for key in ("task", "dataset_transitions", "dataset_seed"):
-            if config[key] != common[key]:
+            if getattr(config, key) != getattr(common, key):
                 raise SystemExit(f"--setting {name!r} changes {key!r}: the settings share one dataset; set it with "
                                  f"--set for all of them")
         configs[name] = config
     out = pathlib.Path(args.out or f"runs/switch_sweep/{args.task}")
     out.mkdir(parents=True, exist_ok=True)
-    suite = load_suite(common["task"], common["suite_root"])
+    suite = load_suite(common.task, common.suite_root)
     data = runner.config_dataset(suite, common)
     trainers = {}  # denoiser_identity -> the name of the first setting that trains that denoiser
     for name, config in configs.items():

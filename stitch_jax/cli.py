@@ -110,10 +110,12 @@ def _suite(args) -> None:
 
 def parse_assignment(text: str) -> tuple[str, str]:
     """`--set KEY=VALUE` -> (dotted key, value text); the runner converts the value to the key's type."""
-    key, sep, value = text.partition("=")
-    if not sep or not key.strip():
-        raise argparse.ArgumentTypeError(f"--set expects KEY=VALUE (e.g. fit.stitch.n_samples=16), got {text!r}")
-    return key.strip(), value
+    from stitch_jax.runner.config import split_assignment
+
+    try:
+        return split_assignment(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
@@ -139,24 +141,24 @@ def add_jobs_argument(parser: argparse.ArgumentParser) -> None:
                                                  "config's jobs)")
 
 
-def eval_config_from_args(args) -> dict:
-    """The eval config of `args.task` (or `--config`) with `--estimators`, `--trials`, `--jobs` and `--set`
+def eval_config_from_args(args):
+    """The EvalConfig of `args.task` (or `--config`) with `--estimators`, `--trials`, `--jobs` and `--set`
     applied."""
-    from stitch_jax import runner
+    from stitch_jax.runner import EvalConfig
 
     path = args.config or paths.EVAL_CONFIGS / f"{args.task}.json"
-    config = runner.load_config(paths.resolve(path))
-    if config["task"] != args.task:
-        raise SystemExit(f"{path} is the eval config of task {config['task']!r}, not --task {args.task!r}")
+    config = EvalConfig.load(path)
+    if config.task != args.task:
+        raise SystemExit(f"{path} is the eval config of task {config.task!r}, not --task {args.task!r}")
     if args.estimators is not None:
         names = [n.strip() for n in args.estimators.split(",") if n.strip()]
-        config = runner.apply_override(config, "estimators", json.dumps(names))
+        config = config.override("estimators", json.dumps(names))
     if args.trials is not None:
-        config = runner.apply_override(config, "trials", str(args.trials))
+        config = config.override("trials", str(args.trials))
     if args.jobs is not None:
-        config = runner.apply_override(config, "jobs", str(args.jobs))
+        config = config.override("jobs", str(args.jobs))
     for key, text in args.overrides:
-        config = runner.apply_override(config, key, text)
+        config = config.override(key, text)
     return config
 
 

@@ -12,14 +12,14 @@ DEMO_CONFIG = paths.EVAL_CONFIGS / "pendulum.json"
 def run_demo(out="runs/demo", *, overrides=(), resume: bool = False, progress: bool = True) -> dict:
     """Evaluate every estimator of the demo config on pendulum into `out`; print the table. Returns the results.
 
-    overrides: `(dotted key, value text)` pairs applied with `runner.apply_override`. Estimators not implemented in
+    overrides: `(dotted key, value text)` pairs applied with `EvalConfig.override`. Estimators not implemented in
     this checkout are skipped with a note.
     """
     from stitch_jax import runner
 
-    config = runner.load_config(DEMO_CONFIG)
+    config = runner.EvalConfig.load(DEMO_CONFIG)
     for key, text in overrides:
-        config = runner.apply_override(config, key, text)
+        config = config.override(key, text)
     state = runner.run_evaluation(config, out, resume=resume, overwrite=True, progress=progress)
     runner.print_summary(state, out)
     return state

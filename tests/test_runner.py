@@ -7,6 +7,7 @@ reversed oracle Spearman −1. STITCH-OPE runs with a 30-step denoiser, 4 rollou
 """
 
 import copy
+import dataclasses
 import json
 import pathlib
 
@@ -15,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stitch_jax import cli, runner
+from stitch_jax import cli, paths, runner
 from stitch_jax.estimators.base import BatchedEstimator, first_nonfinite
 from stitch_jax.suites.load import load_suite
 
@@ -235,7 +236,9 @@ def test_keys_do_not_depend_on_which_estimators_run(tmp_path, interrupted_then_r
 
 
 def test_unavailable_estimators_are_skipped_or_strict(tmp_path, monkeypatch):
-    monkeypatch.setattr(runner, "estimator_classes", lambda: {})
+    from stitch_jax import estimators
+
+    monkeypatch.setitem(estimators.ESTIMATORS, "naive", ("not_written_yet", "Naive"))
     state = runner.run_evaluation(base_config(["good", "naive"]), tmp_path / "r", registry=REGISTRY, suite=SUITE,
                                   figures=False, **QUIET)
     assert list(state["estimators"]) == ["good"] and "not implemented" in state["skipped"]["naive"]
@@ -247,6 +250,73 @@ def test_unavailable_estimators_are_skipped_or_strict(tmp_path, monkeypatch):
     assert not (tmp_path / "t").exists()
 
 
+def test_eval_config_overrides_match_the_dict_form_and_name_bad_keys():
+    """EvalConfig and the dict functions share one schema and grammar: the same overrides give the same JSON form
+    (results.json's, in DEFAULTS' key order), `with_overrides` parses KEY=VALUE, and a bad key or value is the same
+    ValueError either way."""
+    config = runner.EvalConfig.for_task("pendulum")
+    as_dict = runner.load_config(paths.EVAL_CONFIGS / "pendulum.json")
+    assert config.to_dict() == as_dict and list(as_dict) == list(runner.DEFAULTS)
+    changed = config.with_overrides(["fit.stitch.n_samples=16", "figures.rollout_dims=[1]", "jobs=1"])
+    by_dict = as_dict
+    for key, text in (("fit.stitch.n_samples", "16"), ("figures.rollout_dims", "[1]"), ("jobs", "1")):
+        by_dict = runner.apply_override(by_dict, key, text)
+    assert changed.to_dict() == by_dict and changed.fit["stitch"]["n_samples"] == 16 and changed.jobs == 1
+    assert changed.figures.rollout_dims == (1,) and config.fit["stitch"]["n_samples"] == 32  # the original is kept
+    assert runner.EvalConfig.from_dict(json.loads(json.dumps(changed.to_dict()))) == changed
+    for bad, message in (("tirals=3", "unknown key 'tirals' in the top level"), ("trials", "expects KEY=VALUE"),
+                         ("trials=0", "'trials' must be a positive int")):
+        with pytest.raises(ValueError, match=message):
+            config.with_overrides([bad])
+    with pytest.raises(ValueError, match="unknown key 'tirals' in the top level"):
+        runner.apply_override(as_dict, "tirals", "3")
+    with pytest.raises(ValueError, match=r"unknown eval config key\(s\) 'tirals'"):
+        runner.EvalConfig.from_dict({"task": "pendulum", "tirals": 3})
+    with pytest.raises(ValueError, match=r"unknown figures key\(s\) 'dims'; known: rollout_samples, rollout_dims"):
+        runner.EvalConfig.from_dict({"task": "pendulum", "figures": {"dims": [0]}})
+    with pytest.raises(ValueError, match=r"unknown figures key\(s\) 'dims'"):
+        runner.merge_config({"figures": {"dims": [0]}})
+    with pytest.raises(ValueError, match="'task' must name a suite"):
+        runner.validate_config(runner.merge_config({}))
+    with pytest.raises(ValueError, match="figures.rollout_dims must be a list of state indices"):
+        config.override("figures.rollout_dims", "[-1]")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.trials = 3
+
+
+def test_the_estimator_table_is_the_registry():
+    """`stitch_jax.estimators.ESTIMATORS` names every estimator class by its own `name`, in table order."""
+    from stitch_jax import estimators
+
+    classes = runner.estimator_classes()
+    assert tuple(classes) == runner.ESTIMATOR_NAMES == ("stitch", "naive", "pdis", "wpdis", "fqe", "dr", "dre",
+                                                        "mbr", "pgd", "dwm")
+    assert {name: cls.name for name, cls in classes.items()} == {name: name for name in runner.ESTIMATOR_NAMES}
+    assert classes["stitch"] is estimators.StitchOPE and runner.resolve_estimator("dwm") is estimators.DWM
+    assert runner.resolve_estimator("dwm", {"dwm": Lookup}) is Lookup
+
+
+def test_build_estimator_fits_as_the_runner_does(tmp_path):
+    """`build_estimator` + the estimate key give the estimates of `run_estimator` (what `run_evaluation` stores for
+    an estimator); a fit keyword passed as an object replaces the config's, and the oracle's horizon yields to a
+    given one."""
+    from stitch_jax.estimators.base import evaluate
+
+    config = runner.EvalConfig.from_dict({**base_config(["good"]), "fit": {"good": {"values": ORACLE, "noise": 5.0}}})
+    data = SUITE.dataset(1000)
+    record, _ = runner.run_estimator("good", config, SUITE, data, tmp_path / "run", cls=Lookup, log=lambda _: None)
+    assert record["settings"] == {"values": ORACLE, "noise": 5.0} and record["name"] == "good"
+    estimator, info = runner.build_estimator("good", config, SUITE, data, tmp_path / "good", cls=Lookup)
+    assert info == {} and FIT_LOG[-1]["horizon"] == 200 and FIT_LOG[-1]["gamma"] == 0.99
+    result = evaluate(estimator, SUITE, runner.estimator_key(config.seed, "good", "estimate"), config.trials)
+    assert result["estimates"] == record["estimates"]
+    reversed_, _ = runner.build_estimator("good", config, SUITE, data, tmp_path / "good", cls=Lookup,
+                                          values=ORACLE[::-1], noise=0.01, horizon=50)
+    assert FIT_LOG[-1]["values"] == ORACLE[::-1][:2] and FIT_LOG[-1]["horizon"] == 50
+    spearman = evaluate(reversed_, SUITE, jax.random.PRNGKey(0), 2)["metrics"]["spearman"]["mean"]
+    assert spearman == pytest.approx(-1.0)
+
+
 def test_cli_set_parses_nested_typed_keys():
     args = cli.build_parser().parse_args([
         "evaluate", "--task", "pendulum", "--trials", "4", "--jobs", "3", "--estimators", "stitch,fqe",
@@ -255,15 +325,15 @@ def test_cli_set_parses_nested_typed_keys():
         "--set", "figures.rollout_dims=[0, 2]", "--set", "dataset_transitions=5000",
         "--set", "fit.stitch.guidance.reconstruction_scale=0.3", "--set", "fit.stitch.guidance.score_in_clip=true"])
     config = cli.eval_config_from_args(args)
-    assert config["trials"] == 4 and config["jobs"] == 3 and config["estimators"] == ["stitch", "fqe"]
-    stitch = config["fit"]["stitch"]
+    assert config.trials == 4 and config.jobs == 3 and config.estimators == ("stitch", "fqe")
+    stitch = config.fit["stitch"]
     assert stitch["n_samples"] == 16 and type(stitch["n_samples"]) is int
     assert stitch["guidance"]["action_scale"] == 1.0 and type(stitch["guidance"]["action_scale"]) is float
     assert stitch["guidance"]["use_neg_grad"] is False and stitch["reward"] == "true"
     # a GuidanceConfig field the config does not list yet may be added
     assert stitch["guidance"]["reconstruction_scale"] == 0.3 and stitch["guidance"]["score_in_clip"] is True
-    assert config["fit"]["fqe"] == {"iterations": 250} and config["figures"]["rollout_dims"] == [0, 2]
-    assert config["dataset_transitions"] == 5000  # a null default takes any JSON value
+    assert config.fit["fqe"] == {"iterations": 250} and config.figures.rollout_dims == (0, 2)
+    assert config.dataset_transitions == 5000  # a null default takes any JSON value
 
 
 def test_sampler_fit_keyword_from_set_through_json_to_a_sampler_config(tmp_path):
@@ -272,7 +342,7 @@ def test_sampler_fit_keyword_from_set_through_json_to_a_sampler_config(tmp_path)
 
     args = cli.build_parser().parse_args([
         "evaluate", "--task", "pendulum", "--set", 'fit.stitch.sampler={"method": "ddim", "steps": 8}'])
-    settings = cli.eval_config_from_args(args)["fit"]["stitch"]
+    settings = cli.eval_config_from_args(args).fit["stitch"]
     assert settings["sampler"] == {"method": "ddim", "steps": 8}
     settings = json.loads(json.dumps(settings))  # as results.json records them
     models = {"diffusion", "diffusion_overrides"}  # (no denoiser training here)
@@ -318,10 +388,10 @@ def test_eval_configs_are_complete(task, samples, scale, window):
     from stitch_jax.diffusion.config import DiffusionConfig
     from stitch_jax.diffusion.guidance import GuidanceConfig
 
-    config = runner.load_config(f"experiments/configs/eval/{task}.json")
-    assert config["task"] == task and config["estimators"] == list(runner.ESTIMATOR_NAMES)
-    assert set(config["fit"]) == set(runner.ESTIMATOR_NAMES)
-    stitch = config["fit"]["stitch"]
+    config = runner.EvalConfig.load(f"experiments/configs/eval/{task}.json")
+    assert config.task == task and config.estimators == runner.ESTIMATOR_NAMES
+    assert set(config.fit) == set(runner.ESTIMATOR_NAMES)
+    stitch = config.fit["stitch"]
     raw = json.loads(pathlib.Path(stitch["diffusion"]).read_text())
     assert raw.pop("task", task) == task
     assert DiffusionConfig.from_dict(raw).horizon == window
@@ -335,12 +405,12 @@ def test_cpu_protocol_configs_are_complete(task, window):
     2 trials, 8-16 generated rollouts from the task's small x0-prediction denoiser, the task's eval guidance."""
     from stitch_jax.diffusion.config import DiffusionConfig
 
-    config = runner.load_config(f"experiments/configs/eval/{task}_cpu.json")
-    full = runner.load_config(f"experiments/configs/eval/{task}.json")
-    assert config["task"] == task and config["estimators"] == ["stitch", "fqe", "dr", "mbr"]
-    assert config["dataset_transitions"] == 300_000 and config["trials"] == 2
-    stitch = config["fit"]["stitch"]
-    assert 8 <= stitch["n_samples"] <= 16 and stitch["guidance"] == full["fit"]["stitch"]["guidance"]
+    config = runner.EvalConfig.load(f"experiments/configs/eval/{task}_cpu.json")
+    full = runner.EvalConfig.load(f"experiments/configs/eval/{task}.json")
+    assert config.task == task and config.estimators == ("stitch", "fqe", "dr", "mbr")
+    assert config.dataset_transitions == 300_000 and config.trials == 2
+    stitch = config.fit["stitch"]
+    assert 8 <= stitch["n_samples"] <= 16 and stitch["guidance"] == full.fit["stitch"]["guidance"]
     raw = json.loads(pathlib.Path(stitch["diffusion"]).read_text())
     assert raw.pop("task") == task
     denoiser = DiffusionConfig.from_dict(raw)
@@ -398,11 +468,11 @@ def test_a_denoiser_is_reused_by_naming_the_estimator_that_trained_it(interrupte
         runner.fit_keywords("dwm", {"diffusion": "stitch"}, None, 0, tmp_path / "dwm", False)
     config = {**runner.DEFAULTS, "task": "pendulum", "estimators": ["stitch", "dwm"],
               "fit": {"dwm": {"diffusion": "stitch"}}}
-    runner.validate_config(copy.deepcopy(config))
+    runner.EvalConfig.from_dict(copy.deepcopy(config))
     with pytest.raises(ValueError, match="list 'stitch' before 'dwm'"):
-        runner.validate_config({**copy.deepcopy(config), "estimators": ["dwm", "stitch"]})
+        runner.EvalConfig.from_dict({**copy.deepcopy(config), "estimators": ["dwm", "stitch"]})
     with pytest.raises(ValueError, match="needs jobs 1"):
-        runner.validate_config({**copy.deepcopy(config), "jobs": 2})
+        runner.EvalConfig.from_dict({**copy.deepcopy(config), "jobs": 2})
 
 def test_two_jobs_give_the_sequential_estimates_in_config_order_and_keep_a_failure(tmp_path):
     fit = {**base_config([])["fit"], "good": {"values": ORACLE, "noise": 5.0}}  # noisy: the estimates show the keys
@@ -435,7 +505,7 @@ def test_an_exported_denoiser_in_the_work_dir_is_loaded_not_trained(interrupted_
     data = SUITE.dataset(1000)
     work = tmp_path / "stitch" / "denoiser"
     export_trained_diffusion(trained, work, step=30)
-    model, info = runner._denoiser(denoiser_config, None, data, jax.random.PRNGKey(0), work, False)
+    model, info = runner.trained_denoiser(denoiser_config, None, data, jax.random.PRNGKey(0), work, False)
     assert info == {"train_s": 0.0, "resumed_from_step": None, "loaded_from": str(work / "model")}
     assert not (work / "checkpoints").exists()
     for a, b in zip(jax.tree_util.tree_leaves(model.params), jax.tree_util.tree_leaves(trained.params)):
@@ -444,10 +514,11 @@ def test_an_exported_denoiser_in_the_work_dir_is_loaded_not_trained(interrupted_
     assert kwargs["diffusion"].config == trained.config
     export_trained_diffusion(trained, tmp_path / "short", step=20)
     with pytest.raises(ValueError, match="trained 20 steps, the config asks for 30"):
-        runner._denoiser(denoiser_config, None, data, jax.random.PRNGKey(0), tmp_path / "short", False)
+        runner.trained_denoiser(denoiser_config, None, data, jax.random.PRNGKey(0), tmp_path / "short", False)
     export_trained_diffusion(trained, tmp_path / "other", step=30)
     with pytest.raises(ValueError, match="different data"):
-        runner._denoiser(denoiser_config, None, SUITE.dataset(500), jax.random.PRNGKey(0), tmp_path / "other", False)
+        runner.trained_denoiser(denoiser_config, None, SUITE.dataset(500), jax.random.PRNGKey(0), tmp_path / "other",
+                                False)
 
 
 def test_a_record_kept_from_a_run_on_another_device_is_named_in_the_table(interrupted_then_resumed, tmp_path):
@@ -487,7 +558,7 @@ def test_keep_going_records_a_failure_and_runs_the_estimators_after_it(tmp_path,
     assert list(state["estimators"]) == ["good", "reversed"]
     assert "- failing: FAILED (RuntimeError: lookup asked to fail)" in (tmp_path / "go" / "results.md").read_text()
     with pytest.raises(ValueError, match="'keep_going' must be true or false"):
-        runner.validate_config({**runner.merge_config(config), "keep_going": "yes"})
+        runner.EvalConfig.from_dict({**config, "keep_going": "yes"})
 
 
 def test_a_given_dataset_is_used_as_it_is_and_one_of_another_size_refused(tmp_path):
@@ -552,7 +623,7 @@ def test_switch_sweep_share_denoiser_points_later_settings_at_the_first_ones(tmp
     seen = {}
 
     def fake_run(config, run_dir, **kwargs):
-        seen[pathlib.Path(run_dir).name] = config["fit"]["stitch"]
+        seen[pathlib.Path(run_dir).name] = config.fit["stitch"]
         _write_one_row(run_dir)
 
     monkeypatch.setattr(sweep.runner, "run_evaluation", fake_run)
@@ -579,7 +650,7 @@ def test_switch_sweep_records_a_failing_setting_and_goes_on(tmp_path, monkeypatc
 
     def fake_run(config, run_dir, **kwargs):
         ran.append(pathlib.Path(run_dir).name)
-        if config["seed"] == 2:
+        if config.seed == 2:
             raise ValueError("refused combination\nsecond line")
         _write_one_row(run_dir)
 
@@ -603,7 +674,7 @@ def test_dataset_seed_draws_another_dataset_of_the_same_behavior(tmp_path):
         assert not np.allclose(np.asarray(a.observations), np.asarray(b.observations))
     for bad in (-1, "1", True, 1.5):
         with pytest.raises(ValueError, match="dataset_seed"):
-            runner.validate_config(runner.merge_config({**base_config(["good"]), "dataset_seed": bad}))
+            runner.EvalConfig.from_dict({**base_config(["good"]), "dataset_seed": bad})
     config = {**base_config(["good"]), "dataset_seed": 1}
     runner.run_evaluation(config, tmp_path, registry=REGISTRY, suite=SUITE, figures=False, **QUIET)
     with pytest.raises(ValueError, match="dataset_seed"):
