@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.install.stamp
-CONFIG ?= experiments/configs/tiny.json
+CONFIG ?= denoisers/tiny.json
 RUN_DIR ?= runs/$(basename $(notdir $(CONFIG)))
 TASK ?= pendulum
 export PYTHONUNBUFFERED := 1
@@ -31,14 +31,14 @@ eval: install  ## evaluate estimators on a suite: make eval TASK=<name> [ESTIMAT
 	$(PY) -m stitch_jax evaluate --task $(TASK) $(if $(ESTIMATORS),--estimators $(ESTIMATORS)) \
 		$(if $(TRIALS),--trials $(TRIALS)) $(if $(RESUME),--resume) $(foreach kv,$(SET),--set $(kv))
 
-train: install  ## train a trajectory diffusion model: make train CONFIG=experiments/configs/<name>.json
+train: install  ## train a trajectory diffusion model: make train CONFIG=denoisers/<name>.json (shipped) or a file
 	$(PY) -m stitch_jax train --config $(CONFIG) --run-dir $(RUN_DIR)
 
 suite: install  ## build a benchmark suite: make suite TASK=<name> (GPU for the MJX tasks)
 	$(PY) -m stitch_jax suite --task $(TASK)
 
 toy-figures: install  ## write experiments/results/toy_stitching.png and toy_negative_guidance.png
-	JAX_PLATFORMS=cpu $(PY) experiments/toy_figures.py
+	JAX_PLATFORMS=cpu $(PY) -m stitch_jax toy-figures --out-dir experiments/results
 
 benchmark: install  ## GPU: the full protocol on a suite (curve, eval, ablations, consistency on hopper): make benchmark TASK=hopper
 	$(PY) experiments/benchmark.py --task $(TASK)

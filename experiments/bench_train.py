@@ -1,6 +1,6 @@
 """Training throughput of the trajectory diffusion model (steps/s of `stitch_jax.diffusion.train.train_block`).
 
-Hopper config by default (experiments/configs/hopper.json: S = 11, A = 3, T = 8, D = 256, the reference 3.96 M
+Hopper config by default (denoisers/hopper.json: S = 11, A = 3, T = 8, D = 256, the reference 3.96 M
 parameter U-Net) on synthetic transitions (their content does not change the speed). For every variant (conv
 implementation x scan unroll x batch size): compile time (AOT lower + compile, separate), one warm-up block, then
 `--repeats` timed blocks of `--block` steps; steps/s is the median over the timed blocks. Prints a markdown table
@@ -22,17 +22,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from stitch_jax import paths
 from stitch_jax.data.transitions import Transitions
 from stitch_jax.data.normalize import Normalizer
 from stitch_jax.data.windows import window_starts
 from stitch_jax.diffusion.config import DiffusionConfig
 from stitch_jax.diffusion.train import init_train_state, train_block
 
-HOPPER_CONFIG = pathlib.Path(__file__).resolve().parent / "configs" / "hopper.json"
+HOPPER_CONFIG = paths.DENOISER_CONFIGS / "hopper.json"
 
 
 def base_config(tiny: bool) -> tuple[DiffusionConfig, int, int, int]:
-    """(config, obs_dim, act_dim, n_transitions): experiments/configs/hopper.json with hopper's S = 11, A = 3."""
+    """(config, obs_dim, act_dim, n_transitions): denoisers/hopper.json with hopper's S = 11, A = 3."""
     if tiny:
         return DiffusionConfig(horizon=4, n_diffusion_steps=16, dim=8, dim_mults=(1, 2)), 3, 1, 2000
     raw = json.loads(HOPPER_CONFIG.read_text())

@@ -11,7 +11,7 @@ curve        The eval config's STITCH denoiser (its JSON + diffusion_overrides, 
              benchmark settings (the same fitted reward model throughout) estimates all targets for
              --curve-trials trials. Its last stop is the run's full length, and the checkpoint it leaves in
              WORK/eval/stitch/denoiser is the one the eval phase loads (so the curve costs no extra training).
-eval         `stitch_jax.runner.run_evaluation` of experiments/configs/eval/<task>.json in WORK/eval (DWM reuses
+eval         `stitch_jax.runner.run_evaluation` of the shipped eval/<task>.json in WORK/eval (DWM reuses
              STITCH's trained window model) -> results.json, results.md, figures/.
 ablations    T_gen / horizon ∈ --horizons with the oracle recomputed at the same horizon (--horizon-estimators,
              each refitted at that horizon), and STITCH-OPE alone with: a velocity reward instead of the learned
@@ -371,7 +371,7 @@ PHASES = {"curve": phase_curve, "eval": phase_eval, "ablations": phase_ablations
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", required=True)
-    parser.add_argument("--config", help="eval config (default experiments/configs/eval/<task>.json)")
+    parser.add_argument("--config", help="eval config: a file, or a shipped one by name (default eval/<task>.json)")
     parser.add_argument("--phases", default=None, help="comma list of " + ",".join(PHASES) +
                         " (default: all on hopper, eval elsewhere)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")

@@ -714,7 +714,8 @@ def markdown(summary) -> str:
 def parse_args(argv):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", required=True, help="suite (pendulum, hopper, walker2d, halfcheetah)")
-    parser.add_argument("--config", help="eval config JSON (default experiments/configs/eval/<task>.json)")
+    parser.add_argument("--config", help="eval config JSON: a file, or a shipped one by name (default "
+                                         "eval/<task>.json)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override an eval config key (repeatable), e.g. fit.stitch.n_samples=16")
     parser.add_argument("--denoiser", help="trained denoiser run directory (replaces fit.stitch.diffusion)")

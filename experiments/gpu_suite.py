@@ -3,11 +3,11 @@
 For each task: `build_suite(default_recipe(task))` (PPO or SAC with snapshots, 32-rollout screening of every snapshot,
 200-rollout oracle at horizon 768 for ~20 candidates, ladder + behavior selection, 1M-transition behavior dataset
 for the normaliser stats), then the oracle benchmark of the issue: 10 targets × 200 rollouts × 768 steps, timed cold (compile + run)
-and warm (run only). Writes OUT/<task>/ (the suite folder; copy it to experiments/suite/<task>/) and
+and warm (run only). Writes OUT/<task>/ (the suite folder; copy it to stitch_jax/suites/data/<task>/) and
 OUT/timings_<task>.json, and prints a markdown table. The suite is written before the benchmark runs.
 
     PYTHONPATH=.:/tmp/site python3 experiments/gpu_suite.py --task hopper --out $OUT
-    PYTHONPATH=.:/tmp/site python3 experiments/gpu_suite.py --task hopper --bench-only --out experiments/suite
+    PYTHONPATH=.:/tmp/site python3 experiments/gpu_suite.py --task hopper --bench-only --out stitch_jax/suites/data
     PYTHONPATH=.:/tmp/site python3 experiments/gpu_suite.py --task hopper --tiny --out /tmp/suite_tiny   # CPU check
 """
 

@@ -2,7 +2,7 @@
 # Build MJX suites on the GPU box within one call's budget, resumably (PPO state, screening, oracle are kept in
 # runs/suite-build/<task>, which survives between calls while the machine stays warm).
 #   bash experiments/gpu_suites.sh OUT SECONDS task [task ...]
-# A finished suite comes back as OUT/suite_<task>.tgz (unpack into experiments/suite/); an unfinished build's state
+# A finished suite comes back as OUT/suite_<task>.tgz (unpack into stitch_jax/suites/data/); an unfinished build's state
 # as OUT/state_<task>.tgz when it is under 16 MiB (put it in .gpu-state/ and carry that folder to resume on a fresh
 # machine). Each task's log is OUT/log_<task>.txt.
 set -u

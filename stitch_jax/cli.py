@@ -6,7 +6,6 @@ This is the only module that reads files named on a command line; each subcomman
 import argparse
 import dataclasses
 import json
-import runpy
 import sys
 import time
 
@@ -46,7 +45,8 @@ def add_suite_arguments(parser: argparse.ArgumentParser) -> None:
     from stitch_jax.suites.recipe import DEFAULT_ROOT
 
     parser.add_argument("--task", required=True, choices=TASKS)
-    parser.add_argument("--out", default=DEFAULT_ROOT, help=f"suite root; writes OUT/<task>/ (default {DEFAULT_ROOT})")
+    parser.add_argument("--out", default=DEFAULT_ROOT, help=f"suite root; writes OUT/<task>/ (default: the suites "
+                                                           f"shipped in the package, {DEFAULT_ROOT})")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resume", action="store_true",
                         help="continue the build whose state is in the work directory (same recipe)")
@@ -122,7 +122,8 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     """`--task` (required), `--config`, `--estimators`, `--trials`, `--jobs`, `--set`, `--out`, `--resume`,
     `--no-progress`."""
     parser.add_argument("--task", required=True, help="suite to evaluate (pendulum, hopper, walker2d, halfcheetah)")
-    parser.add_argument("--config", help="eval config JSON (default experiments/configs/eval/<task>.json)")
+    parser.add_argument("--config", help="eval config JSON: a file, or a shipped one by name (eval/<name>.json); "
+                                         "default eval/<task>.json")
     parser.add_argument("--estimators", help="comma-separated estimator names (default: the config's list); "
                                              "a named estimator that is not implemented is an error")
     parser.add_argument("--trials", type=int, help="trials per estimator (default: the config's)")
@@ -180,11 +181,9 @@ def _demo(args) -> None:
 
 
 def _toy_figures(args) -> None:
-    script = paths.TOY_FIGURES_SCRIPT
-    if not script.exists():
-        raise SystemExit(f"toy figure script not found at {script} (run from a source checkout)")
-    sys.argv = [str(script)]
-    runpy.run_path(str(script), run_name="__main__")
+    from stitch_jax.toy_figures import write_toy_figures
+
+    write_toy_figures(args.out_dir, seed=args.seed, tiny=args.tiny, progress=not args.no_progress)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -193,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     train = sub.add_parser("train", help="train a trajectory diffusion model from a JSON config")
     train.add_argument("--config", required=True,
-                       help="experiments/configs/<name>.json (relative paths also resolve in the checkout)")
+                       help="DiffusionConfig JSON: a file, or a shipped one by name (denoisers/<name>.json)")
     train.add_argument("--run-dir", required=True, help="directory for checkpoints and logs")
     train.set_defaults(func=_train)
 
@@ -215,13 +214,18 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="STITCH-OPE and every baseline on the CPU pendulum suite (runs/demo)")
     demo.add_argument("--out", default="runs/demo", help="run directory (started afresh unless --resume)")
     demo.add_argument("--set", dest="overrides", action="append", default=[], type=parse_assignment,
-                      metavar="KEY=VALUE", help="override a key of experiments/configs/eval/pendulum.json")
+                      metavar="KEY=VALUE", help="override a key of the shipped eval/pendulum.json")
     demo.add_argument("--resume", action="store_true", help="keep estimators finished in --out")
     add_jobs_argument(demo)
     demo.add_argument("--no-progress", action="store_true")
     demo.set_defaults(func=_demo)
 
-    toy = sub.add_parser("toy-figures", help="write the two toy PNGs under experiments/results/")
+    toy = sub.add_parser("toy-figures", help="train the 2-D toy models and write their two PNGs")
+    toy.add_argument("--out-dir", default="experiments/results", help="directory of the PNGs (default "
+                                                                      "experiments/results)")
+    toy.add_argument("--seed", type=int, default=0)
+    toy.add_argument("--tiny", action="store_true", help="tiny sizes, a smoke run")
+    toy.add_argument("--no-progress", action="store_true")
     toy.set_defaults(func=_toy_figures)
     return parser
 

@@ -1,6 +1,6 @@
 """`make demo`: STITCH-OPE and every baseline on the committed pendulum suite, on CPU, through the runner.
 
-The settings are `experiments/configs/eval/pendulum.json` (the same as `make eval TASK=pendulum`); the run goes to
+The settings are the shipped `eval/pendulum.json` (the same as `make eval TASK=pendulum`); the run goes to
 `runs/demo` (started afresh unless resumed), and the results table and the figures' location are printed.
 """
 

@@ -21,7 +21,7 @@ LAYERS = (
     ("reward", "termination"),
     ("estimators",),
     ("suites",),
-    ("figures",),
+    ("figures", "toy_figures"),
     ("runner",),
     ("demo", "cli", "__main__"),
 )

@@ -375,8 +375,7 @@ def test_cli_rejects_malformed_set_and_a_config_of_another_task(capsys):
     with pytest.raises(SystemExit):
         cli.build_parser().parse_args(["evaluate", "--task", "pendulum", "--set", "no_equals_sign"])
     assert "KEY=VALUE" in capsys.readouterr().err
-    args = cli.build_parser().parse_args(["evaluate", "--task", "hopper", "--config",
-                                          "experiments/configs/eval/pendulum.json"])
+    args = cli.build_parser().parse_args(["evaluate", "--task", "hopper", "--config", "eval/pendulum.json"])
     with pytest.raises(SystemExit, match="not --task 'hopper'"):
         cli.eval_config_from_args(args)
 
@@ -388,11 +387,12 @@ def test_eval_configs_are_complete(task, samples, scale, window):
     from stitch_jax.diffusion.config import DiffusionConfig
     from stitch_jax.diffusion.guidance import GuidanceConfig
 
-    config = runner.EvalConfig.load(f"experiments/configs/eval/{task}.json")
+    config = runner.EvalConfig.load(f"eval/{task}.json")
     assert config.task == task and config.estimators == runner.ESTIMATOR_NAMES
     assert set(config.fit) == set(runner.ESTIMATOR_NAMES)
     stitch = config.fit["stitch"]
-    raw = json.loads(pathlib.Path(stitch["diffusion"]).read_text())
+    assert paths.resolve(stitch["diffusion"]).parent == paths.DENOISER_CONFIGS  # a shipped denoiser, by name
+    raw = json.loads(paths.resolve(stitch["diffusion"]).read_text())
     assert raw.pop("task", task) == task
     assert DiffusionConfig.from_dict(raw).horizon == window
     assert GuidanceConfig(**stitch["guidance"]).action_scale == scale and stitch["n_samples"] == samples
@@ -405,13 +405,13 @@ def test_cpu_protocol_configs_are_complete(task, window):
     2 trials, 8-16 generated rollouts from the task's small x0-prediction denoiser, the task's eval guidance."""
     from stitch_jax.diffusion.config import DiffusionConfig
 
-    config = runner.EvalConfig.load(f"experiments/configs/eval/{task}_cpu.json")
-    full = runner.EvalConfig.load(f"experiments/configs/eval/{task}.json")
+    config = runner.EvalConfig.load(f"eval/{task}_cpu.json")
+    full = runner.EvalConfig.for_task(task)
     assert config.task == task and config.estimators == ("stitch", "fqe", "dr", "mbr")
     assert config.dataset_transitions == 300_000 and config.trials == 2
     stitch = config.fit["stitch"]
     assert 8 <= stitch["n_samples"] <= 16 and stitch["guidance"] == full.fit["stitch"]["guidance"]
-    raw = json.loads(pathlib.Path(stitch["diffusion"]).read_text())
+    raw = json.loads(paths.resolve(stitch["diffusion"]).read_text())
     assert raw.pop("task") == task
     denoiser = DiffusionConfig.from_dict(raw)
     assert (denoiser.horizon, denoiser.n_diffusion_steps, denoiser.predict_epsilon) == (window, 32, False)

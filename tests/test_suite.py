@@ -4,7 +4,6 @@ builds."""
 import dataclasses
 import itertools
 import json
-import pathlib
 import shutil
 import time
 
@@ -13,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stitch_jax import checkpoint
+from stitch_jax import checkpoint, paths
 from stitch_jax.envs import rollout_returns
 from stitch_jax.training.ppo import PPOConfig
 from stitch_jax.training.sac import SACConfig
@@ -22,7 +21,7 @@ from stitch_jax.suites.build import BuildInterrupted, behavior_offset, build_sui
 from stitch_jax.suites.recipe import RECIPE_VERSION, SuiteRecipe, default_recipe
 from stitch_jax.suites.selection import gap_ratio, screen_candidates, select_behavior
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent / "experiments" / "suite"
+ROOT = paths.SUITES
 COMMITTED = sorted(p.name for p in ROOT.iterdir() if (p / "recipe.json").exists())
 
 

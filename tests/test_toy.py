@@ -1,13 +1,11 @@
 """2-D toy (spec §8): dynamics, datasets, policies (per-row switching), and the two effects of the figures:
 windowed stitching beats the full-trajectory model on the switching target; negative guidance vs target-only.
 
-The effect tests train small models once per module (the figure script's configs at smaller sizes) and measure
-with a fixed seed; see experiments/toy_figures.py for the full-size run.
+The effect tests train small models once per module (the figures' configs at smaller sizes) and measure with a
+fixed seed; `stitch_jax.toy_figures.write_toy_figures` is the full-size run.
 """
 
-import importlib.util
 import math
-import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -17,15 +15,6 @@ import pytest
 from stitch_jax.data import Transitions
 from stitch_jax.envs import toy
 from stitch_jax.policies import score
-
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-
-
-def load_figures_module():
-    spec = importlib.util.spec_from_file_location("toy_figures", ROOT / "experiments" / "toy_figures.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 # ------------------------------------------------------------------ environment, datasets, policies
@@ -143,7 +132,9 @@ WINDOW_STEPS = 800
 
 @pytest.fixture(scope="module")
 def figures():
-    return load_figures_module()
+    from stitch_jax import toy_figures
+
+    return toy_figures
 
 
 @pytest.fixture(scope="module")

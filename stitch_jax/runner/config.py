@@ -63,19 +63,20 @@ class FigureSettings:
 class EvalConfig:
     """One evaluation run: which suite, seeds, trials, dataset, estimators and their fit keywords.
 
-    task: the suite (`load_suite(task, suite_root)`). seed: the run seed (estimator keys, not the dataset).
-    trials: estimates per target and estimator. top_k: the regret@k of the metrics. dataset_transitions: the
-    behavior dataset's size (None: the suite's recipe). dataset_seed: None for the suite's own dataset stream (the
-    data every committed result used), an int k for another dataset of the same behavior policy
-    (`runner.dataset_key`). estimators: names, in order. fit: {estimator: JSON fit keywords} (`runner.fit_keywords`
-    turns `diffusion`, `guidance` and `sampler` into objects). figures: `FigureSettings`. jobs: estimators run at
-    once, each in a worker process. keep_going: an estimator that fails is recorded and the run goes on.
+    task: the suite (`load_suite(task, suite_root)`; suite_root None: the suites shipped in the package). seed:
+    the run seed (estimator keys, not the dataset). trials: estimates per target and estimator. top_k: the regret@k
+    of the metrics. dataset_transitions: the behavior dataset's size (None: the suite's recipe). dataset_seed: None
+    for the suite's own dataset stream (the data every committed result used), an int k for another dataset of the
+    same behavior policy (`runner.dataset_key`). estimators: names, in order. fit: {estimator: JSON fit keywords}
+    (`runner.fit_keywords` turns `diffusion`, `guidance` and `sampler` into objects). figures: `FigureSettings`.
+    jobs: estimators run at once, each in a worker process. keep_going: an estimator that fails is recorded and the
+    run goes on.
     Invalid settings are a ValueError naming the key.
     """
 
     description: str = ""
     task: str
-    suite_root: str | None = "experiments/suite"
+    suite_root: str | None = None
     seed: int = 0
     trials: int = 5
     top_k: int = 2

@@ -11,7 +11,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stitch_jax.paths import resolve
 from stitch_jax.suites.recipe import DEFAULT_ROOT, RECIPE_VERSION, stream_key
 
 ARTIFACTS = ("policies", "behavior", "oracle.json", "normalizer.json", "recipe.json")
@@ -48,16 +47,17 @@ class Suite:
         return make_dataset(self.task, self.policy, self.behavior_params, n, key)
 
 
-def load_suite(task_name: str, root=DEFAULT_ROOT) -> Suite:
-    """Load `root/<task_name>/` (a relative `root` not found from the working directory is looked up in the
-    source checkout); FileNotFoundError naming each missing artifact, ValueError on a recipe version mismatch or
-    inconsistent artifacts."""
+def load_suite(task_name: str, root=None) -> Suite:
+    """Load `root/<task_name>/` (default root: the committed suites shipped in the package, `DEFAULT_ROOT`; a
+    relative root is read from the working directory); FileNotFoundError naming each missing artifact, ValueError
+    on a recipe version mismatch or inconsistent artifacts."""
     from stitch_jax import checkpoint
     from stitch_jax.envs.registry import make_task
     from stitch_jax.policies.gaussian import GaussianPolicy
 
-    path = resolve(root) / task_name
-    rebuild = f"rebuild with `python -m stitch_jax suite --task {task_name} --out {root}`"
+    path = pathlib.Path(DEFAULT_ROOT if root is None else root) / task_name
+    out = "" if root is None else f" --out {root}"
+    rebuild = f"rebuild with `python -m stitch_jax suite --task {task_name}{out}`"
     if not path.is_dir():
         raise FileNotFoundError(f"no suite for task {task_name!r} at {path}; {rebuild}")
     missing = [a for a in ARTIFACTS if not (path / a).exists()]

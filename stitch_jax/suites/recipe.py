@@ -6,11 +6,13 @@ import dataclasses
 
 import jax
 
+from stitch_jax.paths import SUITES
 from stitch_jax.training.ppo import PPOConfig
 from stitch_jax.training.sac import SACConfig
 
 RECIPE_VERSION = 1
-DEFAULT_ROOT = "experiments/suite"
+DEFAULT_ROOT = SUITES
+"""Where suites are built and loaded by default: the committed suites shipped in the package."""
 STREAMS = {"ppo": 0, "screen": 1, "oracle": 2, "dataset": 3}
 """Each random stream's key is `fold_in(PRNGKey(seed), stream)`; "ppo" is the trainer's stream (PPO or SAC)."""
 

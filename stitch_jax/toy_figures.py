@@ -1,7 +1,8 @@
 """Toy 2-D figures of spec §8: windowed stitching vs full-trajectory diffusion, and negative guidance.
 
-Writes `toy_stitching.png` and `toy_negative_guidance.png` to `--out-dir` (default experiments/results) and prints
-the measured effects. `make toy-figures` runs `python experiments/toy_figures.py`; `--tiny` is a fast smoke run.
+`write_toy_figures(out_dir)` writes `toy_stitching.png` and `toy_negative_guidance.png` into `out_dir` and logs
+the measured effects (`python -m stitch_jax toy-figures`, `make toy-figures`: into experiments/results; `--tiny`
+is a fast smoke run).
 
 1. Stitching. Data: up-right rollouts from (0, 0) and down-right rollouts from (0, 4.5), an "X". Target: up-right
    until x = 2, then down-right (a "^", never seen whole in the data). A full-trajectory model (T = 128, one
@@ -20,31 +21,23 @@ the measured effects. `make toy-figures` runs `python experiments/toy_figures.py
 The action column of the diffusion models is the heading angle in raw radians.
 """
 
-import argparse
 import functools
 import pathlib
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
-import matplotlib
 import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+from stitch_jax.diffusion.config import DiffusionConfig
+from stitch_jax.diffusion.guidance import GuidanceConfig
+from stitch_jax.diffusion.sampler import sample_chunk
+from stitch_jax.diffusion.stitching import stitch
+from stitch_jax.diffusion.train import train_diffusion
+from stitch_jax.envs import toy
+from stitch_jax.figures import _pyplot
+from stitch_jax.policies.scores import score
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # the repo root, when run as a script
-
-from stitch_jax.diffusion.config import DiffusionConfig  # noqa: E402
-from stitch_jax.diffusion.guidance import GuidanceConfig  # noqa: E402
-from stitch_jax.diffusion.sampler import sample_chunk  # noqa: E402
-from stitch_jax.diffusion.stitching import stitch  # noqa: E402
-from stitch_jax.diffusion.train import train_diffusion  # noqa: E402
-from stitch_jax.envs import toy  # noqa: E402
-from stitch_jax.policies.scores import score  # noqa: E402
-
-RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 T_GEN = toy.EPISODE_LENGTH
 
 SIZES = {
@@ -166,6 +159,7 @@ def run_overlap(key, n_rollouts, full_steps, samples, progress=True, full_batch=
 
 
 def plot_stitching(res, path):
+    plt = _pyplot()
     expected = res["expected"]
     fig, axes = plt.subplots(1, 3, figsize=(15, 5), sharex=True, sharey=True)
     panels = (("Training data (two behaviors)", res["data"][:: max(1, len(res["data"]) // 60)], "tab:gray", False),
@@ -193,6 +187,7 @@ def plot_stitching(res, path):
 
 
 def plot_overlap(res, path, n_drawn=64):
+    plt = _pyplot()
     length = toy.K * (T_GEN - 1)
     fig, axes = plt.subplots(1, 3, figsize=(17, 5), gridspec_kw={"width_ratios": [1, 1, 0.85]})
     panels = (("Target guidance only", "no_neg", "tab:orange"),
@@ -238,46 +233,39 @@ def plot_overlap(res, path, n_drawn=64):
     plt.close(fig)
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--out-dir", default=str(RESULTS))
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--tiny", action="store_true", help="tiny sizes, a smoke run")
-    parser.add_argument("--no-progress", action="store_true")
-    args = parser.parse_args(argv)
-    sizes = SIZES["tiny" if args.tiny else "default"]
-    out_dir = pathlib.Path(args.out_dir)
+def write_toy_figures(out_dir, *, seed: int = 0, tiny: bool = False, progress: bool = True, log=print) -> tuple:
+    """Train and sample both toy experiments (`SIZES["tiny"]` when `tiny`) from `PRNGKey(seed)`, write
+    `out_dir/toy_stitching.png` and `out_dir/toy_negative_guidance.png`, and log the measured effects; returns the
+    two paths."""
+    sizes = SIZES["tiny" if tiny else "default"]
+    out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    progress = not args.no_progress
-    k_stitch, k_overlap = jax.random.split(jax.random.PRNGKey(args.seed))
+    k_stitch, k_overlap = jax.random.split(jax.random.PRNGKey(seed))
 
     start = time.perf_counter()
     st = run_stitching(k_stitch, sizes["n_rollouts"], sizes["full_steps"], sizes["window_steps"], sizes["samples"],
                        progress)
-    plot_stitching(st, out_dir / "toy_stitching.png")
-    print(f"stitching: mean endpoint distance to the target's expected endpoint {st['expected'][-1].round(2)}: "
-          f"full {endpoint_distance(st['full'], st['expected']):.3f}, "
-          f"windowed {endpoint_distance(st['windowed'], st['expected']):.3f}; mean path distance: "
-          f"full {path_distance(st['full'], st['expected']):.3f}, "
-          f"windowed {path_distance(st['windowed'], st['expected']):.3f}")
+    stitching_png, overlap_png = out_dir / "toy_stitching.png", out_dir / "toy_negative_guidance.png"
+    plot_stitching(st, stitching_png)
+    log(f"stitching: mean endpoint distance to the target's expected endpoint {st['expected'][-1].round(2)}: "
+        f"full {endpoint_distance(st['full'], st['expected']):.3f}, "
+        f"windowed {endpoint_distance(st['windowed'], st['expected']):.3f}; mean path distance: "
+        f"full {path_distance(st['full'], st['expected']):.3f}, "
+        f"windowed {path_distance(st['windowed'], st['expected']):.3f}")
 
     ov = run_overlap(k_overlap, sizes["n_rollouts"], sizes["full_steps"], sizes["overlap_samples"], progress,
                      sweep=SWEEP)
-    plot_overlap(ov, out_dir / "toy_negative_guidance.png")
-    print(f"overlap (target heading {toy.OVERLAP_TARGET_MU:+.4f}, behavior {toy.OVERLAP_BEHAVIOR_MU:+.4f}, "
-          f"action_scale {ov['action_var']:.4f}):")
+    plot_overlap(ov, overlap_png)
+    log(f"overlap (target heading {toy.OVERLAP_TARGET_MU:+.4f}, behavior {toy.OVERLAP_BEHAVIOR_MU:+.4f}, "
+        f"action_scale {ov['action_var']:.4f}):")
     for name in ("unguided", "no_neg", "neg", "reference no_neg", "reference neg"):
         states, angles = ov[name]
         h = np.asarray(toy.heading(states))
-        print(f"  {name:17s} mean heading {h.mean():+.4f} (s.e. {h.std() / np.sqrt(len(h)):.4f}), "
-              f"|heading - target| {abs(h.mean() - toy.OVERLAP_TARGET_MU):.4f}, mean angle {angles.mean():+.4f} "
-              f"(std {angles.std():.3f})")
+        log(f"  {name:17s} mean heading {h.mean():+.4f} (s.e. {h.std() / np.sqrt(len(h)):.4f}), "
+            f"|heading - target| {abs(h.mean() - toy.OVERLAP_TARGET_MU):.4f}, mean angle {angles.mean():+.4f} "
+            f"(std {angles.std():.3f})")
     for mult, runs in ov["sweep"].items():
-        print(f"  action_scale x{mult:<5g} mean heading: target only {runs['no_neg'].mean():+.4f}, "
-              f"with negative {runs['neg'].mean():+.4f}")
-    print(f"wrote {out_dir / 'toy_stitching.png'} and {out_dir / 'toy_negative_guidance.png'} "
-          f"in {time.perf_counter() - start:.0f} s")
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+        log(f"  action_scale x{mult:<5g} mean heading: target only {runs['no_neg'].mean():+.4f}, "
+            f"with negative {runs['neg'].mean():+.4f}")
+    log(f"wrote {stitching_png} and {overlap_png} in {time.perf_counter() - start:.0f} s")
+    return stitching_png, overlap_png
