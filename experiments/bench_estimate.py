@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from stitch_jax import devices
 from stitch_jax.data.transitions import Transitions
 from stitch_jax.data.normalize import Normalizer
 from stitch_jax.diffusion.config import DiffusionConfig
@@ -122,8 +123,8 @@ def main(argv=None):
     args = parse_args(argv)
     if args.matmul_precision:
         jax.config.update("jax_default_matmul_precision", args.matmul_precision)
-    device = jax.devices()[0]
-    meta = dict(device=device.device_kind, platform=device.platform, jax=jax.__version__,
+    device = devices.describe()
+    meta = dict(device=device["device"], platform=device["backend"], jax=jax.__version__,
                 xla_flags=os.environ.get("XLA_FLAGS", ""), argv=sys.argv[1:], date=time.strftime("%Y-%m-%d"),
                 score_mode=args.score_mode, matmul_precision=args.matmul_precision, sampler=args.sampler,
                 sampler_steps=args.sampler_steps, eta=args.eta, matmul_dtype=args.matmul_dtype)

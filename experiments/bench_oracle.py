@@ -18,6 +18,7 @@ import time
 import jax
 import numpy as np
 
+from stitch_jax import devices
 from stitch_jax.envs import make_task, rollout_returns
 from stitch_jax.policies import GaussianPolicy
 
@@ -62,14 +63,14 @@ def main(argv=None):
     runs = [timed(call(i + 1))[0] for i in range(args.repeats)]
     median = statistics.median(runs)
     steps = args.policies * args.rollouts * args.horizon
-    device = jax.devices()[0]
+    device = devices.describe()
     result = {
         "task": args.task, "policies": args.policies, "rollouts": args.rollouts, "horizon": args.horizon,
         "gamma": task.gamma, "hidden": args.hidden, "env_steps": steps,
         "first_call_s": first_s, "compile_s_estimate": first_s - median, "run_s_median": median, "runs_s": runs,
         "env_steps_per_s": steps / median,
         "mean_return_per_policy": np.asarray(returns).mean(axis=1).tolist(),
-        "device": getattr(device, "device_kind", str(device)), "backend": jax.default_backend(),
+        "device": device["device"], "backend": device["backend"],
         "jax_version": jax.__version__, "date": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
     print("| task | P x n x H | env steps | first call (s) | compile ≈ (s) | run, median of "

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stitch_jax import paths
+from stitch_jax import devices, paths
 from stitch_jax.data.transitions import Transitions
 from stitch_jax.data.normalize import Normalizer
 from stitch_jax.data.windows import window_starts
@@ -102,15 +102,15 @@ def main(argv=None) -> dict:
     transitions = synthetic_transitions(n, obs_dim, act_dim)
     data = jax.device_put((transitions, jnp.asarray(window_starts(transitions, base.horizon)),
                            Normalizer.for_transitions(transitions)))
-    device = jax.devices()[0]
-    result = {"benchmark": "diffusion training throughput", "device": device.device_kind,
-              "platform": device.platform, "jax": jax.__version__, "python": platform.python_version(),
+    device = devices.describe()
+    result = {"benchmark": "diffusion training throughput", "device": device["device"],
+              "platform": device["backend"], "jax": jax.__version__, "python": platform.python_version(),
               "model": {"horizon": base.horizon, "n_diffusion_steps": base.n_diffusion_steps, "dim": base.dim,
                         "dim_mults": list(base.dim_mults), "obs_dim": obs_dim, "act_dim": act_dim},
               "n_transitions": n, "rows": []}
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    print(f"device: {device.device_kind} ({device.platform}), jax {jax.__version__}")
+    print(f"device: {device['device']} ({device['backend']}), jax {jax.__version__}")
     for conv, unroll, batch in itertools.product(args.conv, args.unroll, batches):
         config = base.replace(conv=conv, scan_unroll=unroll, batch_size=batch, block_steps=block)
         row = bench_variant(config, data, obs_dim, act_dim, block, args.repeats)

@@ -41,7 +41,7 @@ import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from stitch_jax import runner  # noqa: E402
+from stitch_jax import devices, runner  # noqa: E402
 
 ORACLE_ROLLOUTS = 200
 TERMINATION_ROLLOUTS = 100
@@ -106,8 +106,8 @@ def phase_curve(args, config, suite, data, work, out, deadline):
     dconfig, key, run_dir = stitch_denoiser(config, data, work)
     steps = sorted(s for s in args.curve_steps if s < dconfig.steps) + [dconfig.steps]
     store.setdefault("points", {})
-    store.update(device=jax.devices()[0].device_kind, config_steps=dconfig.steps, batch_size=dconfig.batch_size, trials=args.curve_trials,
-                 lr_schedule=dconfig.lr_schedule, learning_rate=dconfig.learning_rate)
+    store.update(device=devices.describe()["device"], config_steps=dconfig.steps, batch_size=dconfig.batch_size,
+                 trials=args.curve_trials, lr_schedule=dconfig.lr_schedule, learning_rate=dconfig.learning_rate)
     reward = None
     for stop in steps:
         if str(stop) in store["points"]:
@@ -400,7 +400,7 @@ def main(argv=None):
     suite = load_suite(config.task, config.suite_root)
     started = time.perf_counter()
     data = runner.config_dataset(suite, config)
-    print(f"[benchmark] {args.task} on {jax.devices()[0].device_kind}: {len(data)} transitions "
+    print(f"[benchmark] {args.task} on {devices.describe()['device']}: {len(data)} transitions "
           f"({time.perf_counter() - started:.1f} s), phases {phases}", flush=True)
     for phase in phases:
         started = time.perf_counter()

@@ -22,6 +22,7 @@ import jax
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
+from stitch_jax import devices  # noqa: E402
 from stitch_jax.envs.registry import MJX_TASKS  # noqa: E402
 from stitch_jax.suites.build import BuildInterrupted, build_suite  # noqa: E402
 from stitch_jax.suites.load import load_suite  # noqa: E402
@@ -69,7 +70,8 @@ def run_task(task: str, out_root: pathlib.Path, tiny: bool, bench: bool, ppo_sec
     total = time.perf_counter() - t0
     rec = suite.recipe
     t = rec["timings_s"]
-    row = {"task": task, "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
+    device = devices.describe()
+    row = {"task": task, "device": device["device"], "backend": device["backend"],
            "trainer": recipe.trainer, "train_env_steps": rec["ladder"]["train_env_steps"],
            "train_updates": rec["ladder"]["train_updates"], "train_s": t[recipe.trainer],
            "train_env_steps_per_s": rec["ladder"]["train_env_steps"] / t[recipe.trainer],
@@ -120,7 +122,7 @@ def main(argv=None):
     if args.bench_only:
         for task in args.task or MJX_TASKS:
             suite = load_suite(task, out_root)
-            res = {"task": task, "device": str(jax.devices()[0].device_kind),
+            res = {"task": task, "device": devices.describe()["device"],
                    **bench_oracle(suite, suite.oracle["n"], suite.oracle["horizon"])}
             print(json.dumps(res, indent=2), flush=True)
         return []

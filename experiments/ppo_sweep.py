@@ -22,6 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
+from stitch_jax import devices  # noqa: E402
 from stitch_jax.envs.registry import make_task  # noqa: E402
 from stitch_jax.suites.recipe import default_recipe, stream_key  # noqa: E402
 from stitch_jax.training.ppo import train_ppo  # noqa: E402
@@ -81,7 +82,7 @@ def main(argv=None):
         parser.error(f"the suite recipe of {args.task} trains with SAC, not PPO: no PPO config to sweep from")
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    result = {"task": args.task, "device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
+    result = {"task": args.task, "device": devices.describe()["device"], "jax": jax.__version__,
               "seconds": args.seconds, "runs": []}
     if args.probe:
         result["env_throughput"] = env_throughput(task, args.probe)

@@ -12,7 +12,7 @@ import pytest
 
 PACKAGE = pathlib.Path(__file__).resolve().parent.parent / "stitch_jax"
 LAYERS = (
-    ("_lazy", "keys", "checks", "paths", "progress", "dict_config", "checkpoint", "sharding", "metrics"),
+    ("_lazy", "keys", "checks", "paths", "progress", "dict_config", "checkpoint", "sharding", "devices", "metrics"),
     ("data",),
     ("diffusion",),
     ("policies",),

@@ -19,11 +19,11 @@ and a denoiser trained here resumes from its checkpoint under `run_dir/<name>/de
 estimators run in worker processes with the same keys, hence the same estimates (`execution`).
 
 Config: `EvalConfig` (JSON fields, `--set` overrides; `config`). Fit keywords are JSON, converted for every
-estimator where they name a model: `diffusion` as a path to a DiffusionConfig JSON (trained here, resumable;
-`diffusion_overrides` replaces fields) or to a trained run directory (loaded), or the name of an estimator earlier
-in the run whose denoiser is reused (e.g. DWM on STITCH's window model: `"diffusion": "stitch"`, jobs 1 only);
-`guidance` as a dict of GuidanceConfig fields and `sampler` as a dict of SamplerConfig fields (e.g.
-`{"method": "ddim", "steps": 8}`).
+estimator where they name a model: `diffusion` as a DiffusionConfig JSON, the user's path or a shipped one by name
+(`denoisers/<name>.json`; trained here, resumable; `diffusion_overrides` replaces fields), or as a trained run
+directory (loaded), or the name of an estimator earlier in the run whose denoiser is reused (e.g. DWM on STITCH's
+window model: `"diffusion": "stitch"`, jobs 1 only); `guidance` as a dict of GuidanceConfig fields and `sampler` as
+a dict of SamplerConfig fields (e.g. `{"method": "ddim", "steps": 8}`).
 
 Modules: `config` (EvalConfig and the `--set` grammar), `build` (estimator classes from the estimator table,
 keys, denoisers, `build_estimator`), `results` (results dict, provenance, results.json / .md, tables),

@@ -18,8 +18,9 @@ import platform
 import subprocess
 import sys
 
-import jax
 import numpy as np
+
+from stitch_jax import devices
 
 METRICS = (("log_rmse", "Log-RMSE", min), ("spearman", "Spearman", max), ("regret_at_1", "Regret@1", min))
 """results.md columns: summary key, header, and which end is best."""
@@ -46,10 +47,9 @@ def versions() -> dict:
 
 
 def device() -> dict:
-    """The default jax backend and its first device, plus the host's CPU count."""
-    first = jax.devices()[0]
-    return {"backend": jax.default_backend(), "device": getattr(first, "device_kind", str(first)),
-            "n_devices": jax.device_count(), "host": platform.node(), "cpu_count": os.cpu_count()}
+    """results.json's "device": `devices.describe()`'s backend, device kind, device count, host and CPU count."""
+    described = devices.describe()
+    return {key: described[key] for key in ("backend", "device", "n_devices", "host", "cpu_count")}
 
 
 def new_results(config: dict, suite, n_transitions: int) -> dict:

@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import pathlib
 import shutil
 import time
@@ -51,6 +50,7 @@ import time
 import jax
 import numpy as np
 
+from stitch_jax import devices
 from stitch_jax.suites.recipe import DEFAULT_ROOT, STREAMS, SuiteRecipe, stream_key
 from stitch_jax.suites.selection import gap_ratio, screen_candidates, select_behavior, select_ladder
 
@@ -213,7 +213,7 @@ class _Work:
         finally:
             self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
             self.write("timings", self.timings)
-            stage_devices, device = self.devices.setdefault(name, []), device_name()
+            stage_devices, device = self.devices.setdefault(name, []), devices.describe()["label"]
             if device not in stage_devices:
                 stage_devices.append(device)
             self.write("devices", self.devices)
@@ -254,12 +254,6 @@ def _oracle(work: _Work, task, policy, params, candidates, recipe, horizon, gamm
     stage = {"candidates": candidates.tolist(), "mean": mean.tolist(), "se": se.tolist()}
     work.write("oracle", stage)
     return stage
-
-
-def device_name() -> str:
-    """This process's first JAX device, e.g. "NVIDIA H100 80GB HBM3" or "cpu (2 cores)"."""
-    device = str(jax.devices()[0].device_kind)
-    return f"{device} ({os.cpu_count()} cores)" if jax.default_backend() == "cpu" else device
 
 
 def built_on(timings: dict, devices: dict) -> str:
@@ -362,7 +356,7 @@ def build_suite(recipe: SuiteRecipe, out_root=DEFAULT_ROOT, progress: bool = Tru
     spec = policy_spec(policy)
     record = {**recipe.to_dict(), "policy": spec, "ladder": ladder, "timings_s": dict(work.timings),
               "streams": dict(STREAMS), "jax_version": jax.__version__, "backend": jax.default_backend(),
-              "device": device_name(), "stage_devices": dict(work.devices)}
+              "device": devices.describe()["label"], "stage_devices": dict(work.devices)}
     out = pathlib.Path(out_root) / recipe.task
     out.mkdir(parents=True, exist_ok=True)
     checkpoint.save(out / "policies", target_params, {"policy": spec, "snapshots": ladder_idx.tolist()})
