@@ -11,7 +11,7 @@ curve        The eval config's STITCH denoiser (its JSON + diffusion_overrides, 
              benchmark settings (the same fitted reward model throughout) estimates all targets for
              --curve-trials trials. Its last stop is the run's full length, and the checkpoint it leaves in
              WORK/eval/stitch/denoiser is the one the eval phase loads (so the curve costs no extra training).
-eval         `stitch_jax.runner.run_evaluation` of experiments/configs/eval/<task>.json in WORK/eval (DWM reuses
+eval         `stitch_jax.runner.run_evaluation` of the shipped eval/<task>.json in WORK/eval (DWM reuses
              STITCH's trained window model) -> results.json, results.md, figures/.
 ablations    T_gen / horizon ∈ --horizons with the oracle recomputed at the same horizon (--horizon-estimators,
              each refitted at that horizon), and STITCH-OPE alone with: a velocity reward instead of the learned
@@ -44,7 +44,7 @@ import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from stitch_jax import paths, runner  # noqa: E402
+from stitch_jax import devices, runner  # noqa: E402
 
 ORACLE_ROLLOUTS = 200
 TERMINATION_ROLLOUTS = 100
@@ -75,54 +75,36 @@ def _save(path: pathlib.Path, data) -> None:
 
 
 def _row(m) -> str:
-    return " | ".join(runner._fmt(m[k]) for k in ("log_rmse", "spearman", "regret_at_1"))
+    return " | ".join(runner.format_stat(m[k]) for k in ("log_rmse", "spearman", "regret_at_1"))
 
 
 def fit_as_in_eval(name, config, suite, data, work):
     """Estimator `name` fitted exactly as the eval phase fits it, its denoiser (trained, reused by name, or still to
-    train) resolved in the eval run directory WORK/eval, as the runner does."""
-    cls = runner.estimator_classes()[name]
-    kwargs, _ = runner.fit_keywords(name, config["fit"].get(name, {}), data, config["seed"], work / "eval" / name,
-                                    False)
-    kwargs = {**runner._horizon_keywords(cls, suite.oracle, kwargs), **kwargs}
-    return cls.fit(data, suite.policy, runner.estimator_key(config["seed"], name, "fit"), task=suite.task,
-                   behavior=(suite.policy, suite.behavior_params), progress=False, **kwargs)
+    train) resolved in the eval run directory WORK/eval."""
+    return runner.build_estimator(name, config, suite, data, work / "eval" / name)[0]
 
 
 def stitch_denoiser(config, data, work: pathlib.Path):
     """(DiffusionConfig, key, run dir) of the eval config's STITCH denoiser, exactly as the runner trains it."""
-    from stitch_jax.diffusion.config import DiffusionConfig
-
-    settings = config["fit"]["stitch"]
-    raw = json.loads(paths.resolve(settings["diffusion"]).read_text())
-    raw.pop("task", None)
-    raw.pop("data", None)
-    raw.update(settings.get("diffusion_overrides") or {})
-    return (DiffusionConfig.from_dict(raw), runner.estimator_key(config["seed"], "stitch", "denoiser"),
-            work / "eval" / "stitch" / "denoiser")
+    settings = config.fit["stitch"]
+    return (runner.diffusion_config(settings["diffusion"], settings.get("diffusion_overrides")),
+            runner.estimator_key(config.seed, "stitch", "denoiser"), work / "eval" / "stitch" / "denoiser")
 
 
 def eval_denoiser(config, data, work: pathlib.Path):
     """The eval phase's STITCH denoiser, resolved in WORK/eval/stitch as the runner resolves it: loaded when it was
     trained (or exported) there, else trained there now (on a fresh machine, where the eval phase did not run)."""
-    kwargs, _ = runner.fit_keywords("stitch", config["fit"]["stitch"], data, config["seed"], work / "eval" / "stitch",
-                                    False)
+    kwargs, _ = runner.fit_keywords("stitch", config.fit["stitch"], data, config.seed, work / "eval" / "stitch", False)
     return kwargs["diffusion"]
 
 
 def fitted_stitch(config, suite, data, diffusion, reward=None, **changes):
-    """StitchOPE with the eval config's settings (reward fitted with the runner's key unless given) and `changes`."""
-    from stitch_jax.estimators.stitch import StitchOPE
-
-    kwargs, _ = runner.fit_keywords("stitch", {k: v for k, v in config["fit"]["stitch"].items()
-                                               if k not in ("diffusion", "diffusion_overrides")},
-                                    data, config["seed"], pathlib.Path("/nonexistent"), False)
-    kwargs.update(T_gen=suite.oracle["horizon"], gamma=suite.oracle["gamma"])
+    """StitchOPE with the eval config's settings on the denoiser `diffusion` (reward fitted with the runner's key
+    unless given) and `changes`."""
     if reward is not None:
-        kwargs["reward"] = reward
-    kwargs.update(changes)
-    return StitchOPE.fit(data, suite.policy, runner.estimator_key(config["seed"], "stitch", "fit"), diffusion=diffusion,
-                         task=suite.task, behavior=(suite.policy, suite.behavior_params), progress=False, **kwargs)
+        changes["reward"] = reward
+    return runner.build_estimator("stitch", config, suite, data, pathlib.Path("/nonexistent"), diffusion=diffusion,
+                                  **changes)[0]
 
 
 def phase_curve(args, config, suite, data, work, out, deadline):
@@ -134,8 +116,8 @@ def phase_curve(args, config, suite, data, work, out, deadline):
     dconfig, key, run_dir = stitch_denoiser(config, data, work)
     steps = sorted(s for s in args.curve_steps if s < dconfig.steps) + [dconfig.steps]
     store.setdefault("points", {})
-    store.update(device=jax.devices()[0].device_kind, config_steps=dconfig.steps, batch_size=dconfig.batch_size, trials=args.curve_trials,
-                 lr_schedule=dconfig.lr_schedule, learning_rate=dconfig.learning_rate)
+    store.update(device=devices.describe()["device"], config_steps=dconfig.steps, batch_size=dconfig.batch_size,
+                 trials=args.curve_trials, lr_schedule=dconfig.lr_schedule, learning_rate=dconfig.learning_rate)
     reward = None
     for stop in steps:
         if str(stop) in store["points"]:
@@ -147,7 +129,7 @@ def phase_curve(args, config, suite, data, work, out, deadline):
         if reward is None:
             reward = fitted_stitch(config, suite, data, model).reward
         est = fitted_stitch(config, suite, data, model, reward=reward)
-        result = evaluate(est, suite, runner.estimator_key(config["seed"], "stitch", "estimate"), args.curve_trials)
+        result = evaluate(est, suite, runner.estimator_key(config.seed, "stitch", "estimate"), args.curve_trials)
         log = [json.loads(line) for line in (run_dir / LOG_FILE).read_text().splitlines()] \
             if (run_dir / LOG_FILE).exists() else []
         losses = [r["loss"] for r in log if r["step"] <= stop][-5:]
@@ -237,7 +219,7 @@ def phase_ablations(args, config, suite, data, work, out, deadline):
     store_path = work / "ablations.json"
     store = _store(store_path)
     model = eval_denoiser(config, data, work)
-    key = runner.estimator_key(config["seed"], "stitch", "estimate")
+    key = runner.estimator_key(config.seed, "stitch", "estimate")
     base = fitted_stitch(config, suite, data, model)
     if suite.task.true_reward is not None:
         other_name, other = "true reward", TrueReward(suite.task.true_reward)
@@ -256,14 +238,13 @@ def phase_ablations(args, config, suite, data, work, out, deadline):
         if name in store["stitch"]:
             continue
         deadline.check(40, f"ablation {name}")
-        result = evaluate(base.replace(**change), suite, key, config["trials"])
+        result = evaluate(base.replace(**change), suite, key, config.trials)
         store["stitch"][name] = {k: result[k] for k in ("estimates", "estimate_s", "compile_s")}
         store["stitch"][name]["metrics"] = {k: result["metrics"][k] for k in ("log_rmse", "spearman", "regret_at_1")}
         _save(store_path, store)
         print(f"[ablation] {name}: {_row(result['metrics'])}", flush=True)
 
     store.setdefault("horizons", {})
-    classes = runner.estimator_classes()
     for horizon in args.horizons:
         entry = store["horizons"].setdefault(str(horizon), {})
         if "oracle" not in entry:
@@ -278,8 +259,8 @@ def phase_ablations(args, config, suite, data, work, out, deadline):
             if name in entry:
                 continue
             deadline.check(60, f"{name} at H={horizon}")
-            record, _ = runner._run_one(name, classes[name], config["fit"].get(name, {}), config, h_suite, data,
-                                        work / "eval", False, print, f"[H={horizon}] {name}")
+            record, _ = runner.run_estimator(name, config, h_suite, data, work / "eval", log=print,
+                                             tag=f"[H={horizon}] {name}")
             entry[name] = {k: record[k] for k in ("estimates", "fit_s", "compile_s", "estimate_s")}
             entry[name]["metrics"] = {k: record["metrics"][k] for k in ("log_rmse", "spearman", "regret_at_1")}
             _save(store_path, store)
@@ -340,8 +321,8 @@ def phase_consistency(args, config, suite, data, work, out, deadline):
                          "targets_terminated": (1 - np.asarray(targets.alive)[..., -1].mean(1)).tolist()}
         _save(store_path, store)
     model = eval_denoiser(config, data, work)
-    key = runner.estimator_key(config["seed"], "consistency", "estimate")
-    trials = config["trials"]
+    key = runner.estimator_key(config.seed, "consistency", "estimate")
+    trials = config.trials
     store.setdefault("estimators", {})
     builders = {"stitch (guided)": lambda: fitted_stitch(config, suite, data, model),
                 "stitch (unguided)": lambda: fitted_stitch(config, suite, data, model,
@@ -396,7 +377,7 @@ PHASES = {"curve": phase_curve, "eval": phase_eval, "ablations": phase_ablations
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", required=True)
-    parser.add_argument("--config", help="eval config (default experiments/configs/eval/<task>.json)")
+    parser.add_argument("--config", help="eval config: a file, or a shipped one by name (default eval/<task>.json)")
     parser.add_argument("--phases", default=None, help="comma list of " + ",".join(PHASES) +
                         " (default: all on hopper, eval elsewhere)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
@@ -419,13 +400,11 @@ def parse_args(argv=None):
     return args
 
 
-def benchmark_config(args) -> dict:
-    """The eval config of parsed arguments: --config (default the task's) with the --set overrides applied."""
-    config = runner.load_config(args.config or f"experiments/configs/eval/{args.task}.json")
-    for kv in args.overrides:
-        k, v = kv.split("=", 1)
-        config = runner.apply_override(config, k, v)
-    return config
+def benchmark_config(args) -> runner.EvalConfig:
+    """The eval config of parsed arguments: --config (a file or a shipped name; default the task's) with the --set
+    overrides applied."""
+    config = runner.EvalConfig.load(args.config) if args.config else runner.EvalConfig.for_task(args.task)
+    return config.with_overrides(args.overrides)
 
 
 def check(argv=None) -> list:
@@ -444,10 +423,10 @@ def main(argv=None):
     out = pathlib.Path(args.out or f"experiments/results/{args.task}")
     work.mkdir(parents=True, exist_ok=True)
     out.mkdir(parents=True, exist_ok=True)
-    suite = load_suite(config["task"], config["suite_root"])
+    suite = load_suite(config.task, config.suite_root)
     started = time.perf_counter()
     data = runner.config_dataset(suite, config)
-    print(f"[benchmark] {args.task} on {jax.devices()[0].device_kind}: {len(data)} transitions "
+    print(f"[benchmark] {args.task} on {devices.describe()['device']}: {len(data)} transitions "
           f"({time.perf_counter() - started:.1f} s), phases {phases}", flush=True)
     for phase in phases:
         started = time.perf_counter()

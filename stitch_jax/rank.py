@@ -43,7 +43,7 @@ DEFAULT_TRIALS = 3
 DEFAULT_GAMMA = 0.99
 DEFAULT_SPEC_FUNCTION = "policies"
 """The function a SPEC that names only a Python file must define."""
-FIT_DEFAULTS = {"stitch": {"diffusion": "experiments/configs/demo.json"}}
+FIT_DEFAULTS = {"stitch": {"diffusion": "denoisers/demo.json"}}
 """Fit keywords used unless `fit` sets them: STITCH-OPE trains the small CPU demo denoiser."""
 USES_BEHAVIOR = ("stitch", "pdis", "wpdis", "dr")
 """Estimators that use the behavior policy (importance weights, negative guidance): when one of them runs, the
@@ -315,7 +315,7 @@ def _run_one(name, cls, settings, data, policy, params, names, task, behavior, h
     log(f"{tag}: fitting {cls.__name__}")
     started = time.perf_counter()
     kwargs, info = runner.fit_keywords(name, settings, data, seed, work / name, progress)
-    kwargs = {**runner._horizon_keywords(cls, {"horizon": horizon, "gamma": gamma}, kwargs), **kwargs}
+    kwargs = {**runner.horizon_keywords(cls, {"horizon": horizon, "gamma": gamma}, kwargs), **kwargs}
     estimator = cls.fit(data, policy, runner.estimator_key(seed, name, "fit"), task=task,
                         behavior=behavior if name in USES_BEHAVIOR else None, progress=progress, **kwargs)
     fit_s = time.perf_counter() - started
@@ -421,8 +421,8 @@ def results_markdown(state: dict) -> str:
 
 def write_results(out: pathlib.Path, state: dict) -> None:
     """Rewrite out/results.json and out/results.md from `state` (each replaced atomically)."""
-    runner._write_atomic(out / RESULTS_JSON, json.dumps(state, indent=1, allow_nan=True))
-    runner._write_atomic(out / RESULTS_MD, results_markdown(state))
+    runner.write_atomic(out / RESULTS_JSON, json.dumps(state, indent=1, allow_nan=True))
+    runner.write_atomic(out / RESULTS_MD, results_markdown(state))
 
 
 def _figure(out: pathlib.Path, state: dict) -> pathlib.Path:

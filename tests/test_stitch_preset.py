@@ -497,7 +497,7 @@ def test_the_eval_config_key_reaches_the_fit_and_the_denoiser_trained_by_the_run
     assert kwargs["guidance"].action_scale == 0.2 and kwargs["sampler"] == SamplerConfig()
     kwargs, _ = runner.fit_keywords("stitch", {"diffusion": str(config_file)}, None, 0, tmp_path / "plain", False)
     assert trained[1].windows == "episode" and "preset" not in kwargs
-    hopper = runner.load_config("experiments/configs/eval/hopper_original.json")["fit"]["stitch"]
+    hopper = runner.load_config("eval/hopper_original.json")["fit"]["stitch"]
     kwargs, _ = runner.fit_keywords("stitch", hopper, None, 0, tmp_path / "hopper", False)
     assert kwargs["preset"] == "original" and trained[2].windows == "reference" and trained[2].steps == 60000
     assert kwargs["guidance"] == GuidanceConfig.d4rl() and "sampler" not in kwargs and "reward" not in kwargs

@@ -22,7 +22,7 @@ import pathlib
 import sys
 
 RESULTS_ROOT = pathlib.Path("experiments/results")
-CONFIGS = pathlib.Path("experiments/configs/eval")
+CONFIGS = pathlib.Path("stitch_jax/configs/eval")
 RUN_KEYS = ("task", "seed", "trials", "top_k", "dataset_transitions", "dataset_seed")
 """The runner's settings shared by every estimator of a run (stitch_jax.runner.RUN_KEYS)."""
 

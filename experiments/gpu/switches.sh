@@ -12,7 +12,6 @@ SEED=$seed DSEED=$dseed SHARE=1 exec bash "$(dirname "$0")/sweep.sh" "$out" "$bu
   "reference_sampler|fit.stitch.sampler={}" \
   "action_scale_1.0|fit.stitch.guidance.action_scale=1.0" \
   "unguided|fit.stitch.guidance.k_guide=0" \
-  "guide_x0|fit.stitch.guidance.guide_x0=true" \
   "no_negative_guidance|fit.stitch.guidance.use_neg_grad=false" \
   "action_scale_0.25|fit.stitch.guidance.action_scale=0.25" \
   "reconstruction_0.3|fit.stitch.guidance.reconstruction_scale=0.3|fit.stitch.sampler={}" \
