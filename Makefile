@@ -41,12 +41,12 @@ toy-figures: install  ## write experiments/results/toy_stitching.png and toy_neg
 	JAX_PLATFORMS=cpu $(PY) -m stitch_jax toy-figures --out-dir experiments/results
 
 benchmark: install  ## GPU: the full protocol on a suite (curve, eval, ablations, consistency on hopper): make benchmark TASK=hopper
-	$(PY) experiments/benchmark.py --task $(TASK)
+	$(PY) experiments/bench/benchmark.py --task $(TASK)
 
 perf: install  ## GPU micro-benchmarks (training, estimate, oracle); JSON under runs/benchmarks
-	$(PY) experiments/bench_train.py --out runs/benchmarks/train.json
-	$(PY) experiments/bench_estimate.py --out runs/benchmarks/estimate.json
-	$(PY) experiments/bench_oracle.py --out runs/benchmarks/oracle.json
+	$(PY) experiments/bench/bench_train.py --out runs/benchmarks/train.json
+	$(PY) experiments/bench/bench_estimate.py --out runs/benchmarks/estimate.json
+	$(PY) experiments/bench/bench_oracle.py --out runs/benchmarks/oracle.json
 
 clean:  ## remove the virtualenv, caches and run outputs
 	rm -rf $(VENV) runs .pytest_cache .hypothesis *.egg-info

@@ -1,4 +1,4 @@
-"""experiments/diagnose.py: its traced sampler reproduces `stitch`, and its per-step records have known values
+"""experiments/diagnosis/diagnose.py: its traced sampler reproduces `stitch`, and its per-step records have known values
 (on the analytic Gaussian denoiser of test_sampler)."""
 
 import importlib.util
@@ -16,7 +16,7 @@ from stitch_jax.diffusion.stitching import stitch
 from conftest import unit_gaussian_score
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("diagnose", ROOT / "experiments" / "diagnose.py")
+_spec = importlib.util.spec_from_file_location("diagnose", ROOT / "experiments" / "diagnosis" / "diagnose.py")
 diagnose = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(diagnose)
 

@@ -580,18 +580,18 @@ def test_a_given_dataset_is_used_as_it_is_and_one_of_another_size_refused(tmp_pa
 
 
 def _load_switch_sweep():
-    """experiments/switch_sweep.py as a module."""
+    """experiments/sweeps/switch_sweep.py as a module."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("switch_sweep", pathlib.Path(__file__).parents[1] / "experiments"
-                                                  / "switch_sweep.py")
+                                                  / "sweeps" / "switch_sweep.py")
     sweep = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(sweep)
     return sweep
 
 
 def test_switch_sweep_runs_each_setting_on_one_dataset(tmp_path, monkeypatch):
-    """experiments/switch_sweep.py: each setting's overrides reach its own run (its results.json config), the
+    """experiments/sweeps/switch_sweep.py: each setting's overrides reach its own run (its results.json config), the
     dataset is regenerated once for all settings, and sweep.md has one named row per setting."""
     sweep = _load_switch_sweep()
     calls = []

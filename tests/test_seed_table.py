@@ -1,4 +1,4 @@
-"""experiments/seed_table.py: mean ± SE over denoiser seeds and paired differences, on hand-made results."""
+"""experiments/sweeps/seed_table.py: mean ± SE over denoiser seeds and paired differences, on hand-made results."""
 
 import importlib.util
 import json
@@ -10,7 +10,7 @@ import pytest
 
 def load_seed_table():
     spec = importlib.util.spec_from_file_location(
-        "seed_table", pathlib.Path(__file__).parents[1] / "experiments" / "seed_table.py")
+        "seed_table", pathlib.Path(__file__).parents[1] / "experiments" / "sweeps" / "seed_table.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# experiments/benchmark.py on one suite in one GPU call, resuming from what has landed in the repository:
+# experiments/bench/benchmark.py on one suite in one GPU call, resuming from what has landed in the repository:
 #   [ESTIMATORS=a,b] [BENCH_ARGS='...'] bash experiments/gpu/benchmark.sh OUT SECONDS TASK [PHASES]
 # PHASES: comma list of curve, eval, ablations, consistency (default benchmark.py's: all four on hopper, curve and
 # eval elsewhere); a phase that has landed is not run again
@@ -39,7 +39,7 @@ read -ra extra <<< "${BENCH_ARGS:-}"
 # benchmark.py starts no item in its last 90 s (an item may run past its deadline); its hard limit leaves 30 s to
 # land, pack and export
 deadline=$(( $(seconds_left) - 90 ))
-step benchmark $(( deadline + 60 )) python3 experiments/benchmark.py "${args[@]}" --deadline-s "$deadline" \
+step benchmark $(( deadline + 60 )) python3 experiments/bench/benchmark.py "${args[@]}" --deadline-s "$deadline" \
   ${extra[@]+"${extra[@]}"}
 rc=$STEP_RC
 

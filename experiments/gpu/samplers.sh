@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# STITCH-OPE's accuracy and seconds per reverse-process sampler on one suite (experiments/sampler_sweep.py) in one
+# STITCH-OPE's accuracy and seconds per reverse-process sampler on one suite (experiments/sweeps/sampler_sweep.py) in one
 # GPU call:
 #   [SETS='KEY=VALUE ...'] bash experiments/gpu/samplers.sh OUT SECONDS TASK SAMPLERS
 # SAMPLERS: sampler_sweep's --samplers (e.g. ddpm,ddim:64,ddim:32). The eval config's STITCH-OPE (seed 0 on the
@@ -23,7 +23,7 @@ if [ -f "$results/sampler_sweep.json" ]; then log "nothing left: $results/sample
 args=(--task "$task" --samplers "$samplers" --repeats 2 --no-progress --out "$work")
 read -ra sets <<< "${SETS:-}"
 for assignment in ${sets[@]+"${sets[@]}"}; do args+=(--set "$assignment"); done
-step sampler_sweep $(( $(seconds_left) - 30 )) python3 experiments/sampler_sweep.py "${args[@]}"
+step sampler_sweep $(( $(seconds_left) - 30 )) python3 experiments/sweeps/sampler_sweep.py "${args[@]}"
 rc=$STEP_RC
 landed=()
 if [ -f "$work/sampler_sweep.json" ]; then

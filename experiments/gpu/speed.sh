@@ -5,13 +5,13 @@
 # row per measurement) and is not run again once landed; a step cut short lands as <step>.partial.json.
 # Steps (default: estimate ddim32 bf16 f32 tf32 train):
 #   estimate  StitchOPE.estimate, DDPM over all D = 256 steps, 1 and 5 trials per call, median of 3 warm runs,
-#             compile apart (experiments/bench_estimate.py: 10 targets x 50 samples x T_gen 768, reference U-Net)
+#             compile apart (experiments/bench/bench_estimate.py: 10 targets x 50 samples x T_gen 768, reference U-Net)
 #   ddim32    the same with DDIM at 32 steps (eta 0)
 #   bf16      the same with bfloat16 matmul operands (float32 accumulation)
 #   f32       DDPM, 1 trial, jax_default_matmul_precision=float32 (full float32 matmuls)
 #   tf32      DDPM, 1 trial, jax_default_matmul_precision=tensorfloat32
-#   train     diffusion training steps/s at batch 128 and 1024 (experiments/bench_train.py, einsum convolutions)
-#   oracle    the MJX oracle, 10 policies x 200 rollouts x 768 steps (experiments/bench_oracle.py)
+#   train     diffusion training steps/s at batch 128 and 1024 (experiments/bench/bench_train.py, einsum convolutions)
+#   oracle    the MJX oracle, 10 policies x 200 rollouts x 768 steps (experiments/bench/bench_oracle.py)
 #   xla       DDPM, 1 trial, under XLA command buffers for every op kind and with command buffers off
 #             (xla_cmdbuf_all.json, xla_cmdbuf_off.json; the flags are in meta.xla_flags)
 #   profile   a profiler trace of one warm DDPM estimate at T_gen 64 (OUT/<name>.profile.tgz; never "landed")
@@ -55,7 +55,7 @@ measure() {  # measure NAME LIMIT CMD...: step NAME with `--out WORK/NAME.json` 
   if (( STEP_RC == 0 )); then cp "$work/$label.json" "$speed/$label.json"; landed+=("$speed/$label.json")
   else cp "$work/$label.json" "$speed/$label.partial.json"; landed+=("$speed/$label.partial.json"); fi
 }
-estimate=(python3 experiments/bench_estimate.py --repeats 3)
+estimate=(python3 experiments/bench/bench_estimate.py --repeats 3)
 for s in ${todo[@]+"${todo[@]}"}; do
   case $s in
     estimate) measure estimate 170 "${estimate[@]}" --trials 1,5 ;;
@@ -63,8 +63,8 @@ for s in ${todo[@]+"${todo[@]}"}; do
     bf16) measure bf16 170 "${estimate[@]}" --trials 1,5 --matmul-dtype bfloat16 ;;
     f32) measure f32 110 "${estimate[@]}" --trials 1 --matmul-precision float32 ;;
     tf32) measure tf32 80 "${estimate[@]}" --trials 1 --matmul-precision tensorfloat32 ;;
-    train) measure train 120 python3 experiments/bench_train.py --batch 128 1024 --conv einsum --block 500 --repeats 3 ;;
-    oracle) measure oracle 70 python3 experiments/bench_oracle.py ;;
+    train) measure train 120 python3 experiments/bench/bench_train.py --batch 128 1024 --conv einsum --block 500 --repeats 3 ;;
+    oracle) measure oracle 70 python3 experiments/bench/bench_oracle.py ;;
     xla) for variant in xla_cmdbuf_all xla_cmdbuf_off; do
            measure "$variant" 90 env XLA_FLAGS="${xla_flags[$variant]}" "${estimate[@]}" --trials 1
          done ;;

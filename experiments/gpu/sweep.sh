@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The evaluation runner under named settings of one suite (experiments/switch_sweep.py) in one GPU call:
+# The evaluation runner under named settings of one suite (experiments/sweeps/switch_sweep.py) in one GPU call:
 #   [SEED=1] [DSEED=1] [SHARE=1] [ESTIMATORS=stitch] [SETS='KEY=VALUE ...'] [LAND=DIR] \
 #     bash experiments/gpu/sweep.sh OUT SECONDS TASK NAME 'SETTING' ...
 # SETTING: 'NAME|KEY=VALUE|...' (switch_sweep's --setting). SEED and DSEED: the run seed and dataset_seed of every
@@ -37,7 +37,7 @@ for assignment in ${sets[@]+"${sets[@]}"}; do args+=(--set "$assignment"); done
 # the estimators last, after SETS (e.g. DWM alone needs its own fit.dwm.diffusion first)
 args+=(--set "estimators=[\"$(sed 's/,/","/g' <<< "${ESTIMATORS:-stitch}")\"]")
 for setting in "${todo[@]}"; do args+=(--setting "$setting"); done
-step sweep $(( $(seconds_left) - 30 )) python3 experiments/switch_sweep.py "${args[@]}"
+step sweep $(( $(seconds_left) - 30 )) python3 experiments/sweeps/switch_sweep.py "${args[@]}"
 rc=$STEP_RC
 
 landed=() failed=0

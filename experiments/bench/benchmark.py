@@ -1,7 +1,7 @@
 """The GPU benchmark of one MJX suite (`make benchmark TASK=<task>`): the full protocol, plus on hopper the
 denoiser-steps curve, the ablations and the consistency table.
 
-    python experiments/benchmark.py --task hopper [--phases curve,eval,ablations,consistency] [--deadline-s S]
+    python experiments/bench/benchmark.py --task hopper [--phases curve,eval,ablations,consistency] [--deadline-s S]
 
 Phases, each resumable (a finished item is kept in WORK/<phase>.json and skipped on the next call; the denoiser
 and the runner resume from their own checkpoints):
@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))
 
 from stitch_jax import devices, runner  # noqa: E402
 

@@ -5,7 +5,7 @@ seconds (the learning-rate schedule spans the preset's `total_steps`) and record
 optional env-throughput probe times bare vectorised env steps at several batch sizes. Writes one JSON (curves,
 configs, steps/s, device) and prints a markdown table; each run is appended to the JSON as it finishes.
 
-    PYTHONPATH=.:/tmp/site python3 experiments/ppo_sweep.py --task hopper --seconds 100 --out $OUT/sweep.json \
+    PYTHONPATH=.:/tmp/site python3 experiments/sweeps/ppo_sweep.py --task hopper --seconds 100 --out $OUT/sweep.json \
         --presets g99 g997 g99_sgd
 """
 
@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))
 
 from stitch_jax import devices  # noqa: E402
 from stitch_jax.envs.registry import make_task  # noqa: E402

@@ -6,9 +6,9 @@ evaluate ... --set 'fit.stitch.sampler={...}'`. Per sampler: compile seconds, th
 `estimate` (`estimators.base.evaluate`) and the median seconds of it and `--repeats` more warm runs (their
 process CPU seconds too: a steadier measure than wall time on a shared CPU); the device.
 
-    JAX_PLATFORMS=cpu .venv/bin/python experiments/sampler_sweep.py --task pendulum --set seed=1 \\
+    JAX_PLATFORMS=cpu .venv/bin/python experiments/sweeps/sampler_sweep.py --task pendulum --set seed=1 \\
         --samplers ddpm,ddim:16,ddim:8,ddim:4 --out runs/sampler_sweep/pendulum
-    python3 experiments/sampler_sweep.py --task hopper --samplers ddpm,ddim:64,ddim:32,ddim:16 --out $OUT/sweep
+    python3 experiments/sweeps/sampler_sweep.py --task hopper --samplers ddpm,ddim:64,ddim:32,ddim:16 --out $OUT/sweep
 
 `--samplers`: comma-separated `ddpm`, `ddim:K` or `ddim:K:eta`: each sets the sampler's method, steps and eta; its
 other fields (e.g. `clip_denoised`) are the config's `fit.stitch.sampler`. The estimator (denoiser, reward model,

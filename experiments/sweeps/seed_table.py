@@ -1,8 +1,8 @@
 """One table of settings measured over several denoiser seeds: mean ± SE over seeds and the paired difference
-against a base setting, from the run directories of `experiments/switch_sweep.py` (or `python -m stitch_jax
+against a base setting, from the run directories of `experiments/sweeps/switch_sweep.py` (or `python -m stitch_jax
 evaluate`) named `<setting>_s<seed>`:
 
-    python experiments/seed_table.py runs/cpu --base base --out experiments/results/diagnosis/hopper_cpu.md
+    python experiments/sweeps/seed_table.py runs/cpu --base base --out experiments/results/diagnosis/hopper_cpu.md
 
 Every `results.json` under the root is read; each (setting, seed) contributes its per-trial-mean metrics of every
 estimator it ran (a setting's own STITCH-OPE row is named by the setting; the other estimators' rows by their

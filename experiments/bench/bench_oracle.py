@@ -1,7 +1,7 @@
 """Time the shared oracle: `rollout_returns` for P policies x n rollouts x H steps (default hopper 10 x 200 x 768).
 
-    PYTHONPATH=.:/tmp/site python3 experiments/bench_oracle.py --out $OUT/bench_oracle.json
-    JAX_PLATFORMS=cpu .venv/bin/python experiments/bench_oracle.py --tiny --out /tmp/bench_oracle.json
+    PYTHONPATH=.:/tmp/site python3 experiments/bench/bench_oracle.py --out $OUT/bench_oracle.json
+    JAX_PLATFORMS=cpu .venv/bin/python experiments/bench/bench_oracle.py --tiny --out /tmp/bench_oracle.json
 
 The first call compiles and runs; then `--repeats` calls with fresh keys run the cached program. Compile time
 is estimated as first call minus the median run. Policies are randomly initialised tanh-Gaussian MLPs; the cost

@@ -6,8 +6,8 @@ implementation x scan unroll x batch size): compile time (AOT lower + compile, s
 `--repeats` timed blocks of `--block` steps; steps/s is the median over the timed blocks. Prints a markdown table
 and writes JSON to --out (rewritten after every variant, so a timeout keeps what finished).
 
-    PYTHONPATH=.:/tmp/site python3 experiments/bench_train.py --out $OUT/train.json
-    JAX_PLATFORMS=cpu PYTHONPATH=. python3 experiments/bench_train.py --tiny --out /tmp/train_tiny.json
+    PYTHONPATH=.:/tmp/site python3 experiments/bench/bench_train.py --out $OUT/train.json
+    JAX_PLATFORMS=cpu PYTHONPATH=. python3 experiments/bench/bench_train.py --tiny --out /tmp/train_tiny.json
 """
 
 import argparse

@@ -7,8 +7,8 @@ D4RL guidance with negative guidance (autodiff scores of the target and behavior
 termination predicate, a 5-member reward-model ensemble. 1 trial and 5 trials, each in one call. Timings are of
 `estimate` (including the device→host copy of the values) after `compile`, so every timed run is warm.
 
-    PYTHONPATH=.:/tmp/site python3 experiments/bench_estimate.py --out $OUT/bench_estimate.json
-    JAX_PLATFORMS=cpu .venv/bin/python experiments/bench_estimate.py --tiny --out /tmp/bench_tiny.json
+    PYTHONPATH=.:/tmp/site python3 experiments/bench/bench_estimate.py --out $OUT/bench_estimate.json
+    JAX_PLATFORMS=cpu .venv/bin/python experiments/bench/bench_estimate.py --tiny --out /tmp/bench_tiny.json
 
 Variants: `--unroll 1,4` (unroll of the denoising scan), `--matmul-precision` (jax_default_matmul_precision),
 `--score-mode reference` (the official code's unit-Gaussian scores: no backward pass), `--sampler ddim

@@ -6,7 +6,7 @@ those that use it), then for P = 10 (the suite's targets) and P = 100 (each targ
 its params): the estimate program is compiled (timed apart), run once more as warm-up, then timed `--repeats` times;
 the median is reported. Writes JSON (`--out`) and prints a Markdown table.
 
-    python experiments/bench_rank.py --estimators fqe,mbr,wpdis,pdis --repeats 3 --out runs/benchmarks/rank.json
+    python experiments/bench/bench_rank.py --estimators fqe,mbr,wpdis,pdis --repeats 3 --out runs/benchmarks/rank.json
 """
 
 import argparse

@@ -5,7 +5,7 @@ Each setting is a name and `--set`-style overrides applied on top of the common 
 `runner.run_evaluation` into OUT/<name>/ with `resume` (a finished setting is kept), and its first row of
 results.md is printed and appended to OUT/sweep.md:
 
-    PYTHONPATH=. .venv/bin/python experiments/switch_sweep.py --task hopper --estimators stitch --trials 1 \\
+    PYTHONPATH=. .venv/bin/python experiments/sweeps/switch_sweep.py --task hopper --estimators stitch --trials 1 \\
         --set seed=1 --set fit.stitch.n_samples=8 --set fit.stitch.diffusion=.gpu-state/denoiser_hopper_s1 \\
         --set 'fit.stitch.diffusion_overrides={}' --out runs/switches_cpu/hopper \\
         --setting default --setting 'refscore|fit.stitch.score_mode="reference"'
