@@ -84,7 +84,7 @@ runner.format_stat(x); runner.__doc__; paths._private; other._fmt
     assert sorted(private_runner_uses(source)) == sorted([
         "line 6: from stitch_jax.runner import _fmt", "line 7: from stitch_jax.runner.execution import _run_one",
         "line 9: runner._fmt", "line 9: r._denoiser", "line 9: stitch_jax.runner._x",
-        "line 9: results.write_atomic", "line 9: build._table_class"])
+        "line 9: build._table_class"])
 
 
 @pytest.mark.parametrize("script", sorted(p.relative_to(EXPERIMENTS).as_posix() for p in EXPERIMENTS.rglob("*.py")))

@@ -65,7 +65,7 @@ def main():
             started = time.perf_counter()
         settings = {**rank.FIT_DEFAULTS.get(name, {}), **json.loads(args.fit).get(name, {})}
         kwargs, _ = runner.fit_keywords(name, settings, data, 0, pathlib.Path("runs/bench_rank") / name, False)
-        kwargs = {**runner._horizon_keywords(cls, {"horizon": horizon, "gamma": gamma}, kwargs), **kwargs}
+        kwargs = {**runner.horizon_keywords(cls, {"horizon": horizon, "gamma": gamma}, kwargs), **kwargs}
         estimator = cls.fit(data, suite.policy, runner.estimator_key(0, name, "fit"), task=None,
                             behavior=behavior if name in rank.USES_BEHAVIOR else None, progress=False, **kwargs)
         record = {"fit_s": time.perf_counter() - started}

@@ -16,7 +16,6 @@ denoiser's D. Prints one line per command and exits 1 if any failed.
 
 import importlib.util
 import inspect
-import json
 import pathlib
 import sys
 import traceback
@@ -60,9 +59,9 @@ def accepted_keywords(cls) -> set | None:
 
 
 def check_fit(name: str, cls, settings: dict) -> None:
-    from stitch_jax import paths, runner
-    from stitch_jax.diffusion.config import DiffusionConfig
+    from stitch_jax import runner
     from stitch_jax.diffusion.guidance import GuidanceConfig
+    from stitch_jax.estimators.stitch_preset import get_preset
     from stitch_jax.diffusion.sampler import SamplerConfig
 
     accepted = accepted_keywords(cls)
@@ -75,26 +74,22 @@ def check_fit(name: str, cls, settings: dict) -> None:
     sampler = SamplerConfig.from_dict(settings["sampler"]) if isinstance(settings.get("sampler"), dict) else None
     spec, overrides = settings.get("diffusion"), settings.get("diffusion_overrides")
     if isinstance(spec, str) and spec not in runner.ESTIMATOR_NAMES and spec.endswith(".json"):
-        path = paths.resolve(spec)
-        if not path.is_file():
-            raise FileNotFoundError(f"fit.{name}.diffusion: no diffusion config at {spec}")
-        raw = json.loads(path.read_text())
-        raw.pop("task", None)
-        raw.pop("data", None)
-        raw.update(overrides or {})
-        diffusion = DiffusionConfig.from_dict(raw)
+        preset = get_preset(settings["preset"]) if settings.get("preset") else None
+        diffusion = runner.diffusion_config(spec, overrides, preset)
         if sampler is not None:
             sampler.n_steps(diffusion.n_diffusion_steps)
     elif overrides and not isinstance(spec, str):
         raise ValueError(f"fit.{name}.diffusion_overrides needs fit.{name}.diffusion to be a config path")
 
 
-def check_config(config: dict) -> None:
+def check_config(config) -> None:
+    """Every estimator's fit settings of `config` (an EvalConfig or its dict) checked against its class."""
     from stitch_jax import runner
 
+    config = runner.as_eval_config(config)
     classes = runner.estimator_classes()
-    for name in config["estimators"]:
-        check_fit(name, classes[name], config["fit"].get(name, {}))
+    for name in config.estimators:
+        check_fit(name, classes[name], config.fit.get(name, {}))
 
 
 def configs_of(words: list, cache: dict) -> list:

@@ -65,9 +65,9 @@ def check(argv=None) -> list:
     `fit.stitch.sampler` set to that sampler's fields over the config's."""
     args = parse_args(argv)
     config = cli.eval_config_from_args(args)
-    stitch = config["fit"].get("stitch", {})
-    return [{**config, "fit": {**config["fit"], "stitch": {**stitch, "sampler": {**stitch.get("sampler", {}),
-                                                                                  **parse_sampler(text)}}}}
+    stitch = config.fit.get("stitch", {})
+    return [config.replace(fit={**config.fit, "stitch": {**stitch, "sampler": {**stitch.get("sampler", {}),
+                                                                              **parse_sampler(text)}}})
             for text in args.samplers.split(",")]
 
 
