@@ -9,7 +9,7 @@
 # OUT gets, per entry that ran, <entry>.tgz (its results at their repository paths and its log; unpack at the
 # repository root) and <entry>[.<setting>].model.tgz (trained denoisers, while the 8-file limit allows: the first
 # entries' are kept), plus manifest.json (per entry: status, what its plan had left, rc, seconds, estimate, limit,
-# files; the card, the commit, the files dropped) and queue.log (this log, with the last lines of every entry).
+# files; the card, the tree id, the files dropped) and queue.log (this log, with the last lines of every entry).
 # Past 8 files, the last entries' models are dropped first, then the last archives bundled into more_entries.tar.
 # QUEUE=FILE reads another queue file. Exit status 1 when an entry that ran exited non-zero.
 #
@@ -59,9 +59,13 @@ for name in ${only[@]+"${only[@]}"}; do
   grep -q "^$name	" <<< "$entries" || { echo "run_queue.sh: no queue entry $name" >&2; exit 2; }
 done
 
-commit=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
+# The tree that runs, as a git tree id of the files git tracks or does not ignore: the device machine's copy of the
+# working tree need not carry the commit it came from, so the id is compared with `git rev-parse <commit>^{tree}`.
+commit=$(index=$(mktemp -u) && GIT_INDEX_FILE=$index git add -A . 2>/dev/null && GIT_INDEX_FILE=$index git write-tree \
+  2>/dev/null | cut -c1-12; rm -f "$index") || true
+commit=${commit:-unknown}
 device=$(device_name)
-log "queue: $(date -u +%Y-%m-%dT%H:%M:%SZ), $total s, commit $commit, device: $device$(dry && echo ', DRY RUN')"
+log "queue: $(date -u +%Y-%m-%dT%H:%M:%SZ), $total s, tree $commit, device: $device$(dry && echo ', DRY RUN')"
 rows=$(mktemp)
 failed=0 produced=()  # produced: the files the entries wrote, in queue order
 while IFS=$'\t' read -r name estimate run; do
@@ -154,7 +158,7 @@ for line in open(rows):
         row[key] = int(row[key]) if row[key] else None
     row["files"] = row["files"].split()
     entries.append(row)
-manifest = dict(date=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), device=device, commit=commit,
+manifest = dict(date=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), device=device, tree=commit,
                 budget_s=int(total), used_s=int(used), dry_run=dry == "1", entries=entries, dropped=dropped)
 if dry == "1":
     manifest["check"] = check
