@@ -1,4 +1,4 @@
-"""Reconstruction guidance: the guide also moves the states of the noisy window, through the denoiser (issue #12).
+"""Reconstruction guidance: the guide also moves the states of the noisy window, through the denoiser.
 
 Guiding the posterior mean's actions (`guidance.guide_actions`) leaves its states where the denoiser put them, so
 the states answer to the guided actions only through later denoiser calls; for targets unlike the behavior the
