@@ -171,11 +171,10 @@ def test_one_step_applies_the_guidance_of_every_replaced_step_at_once():
 def test_sampler_config_checks_and_round_trip():
     config = SamplerConfig(method="ddim", steps=8, eta=0.5)
     assert SamplerConfig.from_dict(config.to_dict()) == config
-    assert config.to_dict() == {"method": "ddim", "steps": 8, "eta": 0.5, "clip_denoised": False, "x0_bounds": None,
+    assert config.to_dict() == {"method": "ddim", "steps": 8, "eta": 0.5, "clip_denoised": False,
                                 "matmul_dtype": "float32", "matmul_precision": "default"}
-    boxed = SamplerConfig(clip_denoised=True, x0_bounds=np.array([[0.0, -1.0], [1.0, 2.0]], np.float32))
-    assert boxed.to_dict()["x0_bounds"] == [[0.0, -1.0], [1.0, 2.0]]
-    np.testing.assert_array_equal(SamplerConfig.from_dict(boxed.to_dict()).x0_bounds, boxed.x0_bounds)
+    clipping = SamplerConfig(clip_denoised=True)
+    assert SamplerConfig.from_dict(clipping.to_dict()) == clipping
     assert len(jax.tree_util.tree_leaves(config)) == 1  # eta traced, method and steps static
     assert SamplerConfig().n_steps(32) == 32 and config.n_steps(32) == 8
     for bad, message in [(dict(method="dpm"), "method must be one of"), (dict(method="ddim", steps=0), "steps"),

@@ -116,8 +116,8 @@ def test_transition_error_is_zero_on_real_pendulum_steps_and_none_without_a_stat
 
 
 def test_traced_stitch_reproduces_the_clipped_sampler():
-    """x0_bounds clips x̂₀ as SamplerConfig.clip_denoised does: the traced rollouts equal stitch's with the clip, and
-    a tight box changes them (they differ from the unclipped ones)."""
+    """x0_bounds with SamplerConfig.clip_denoised clips x̂₀ as stitch does: the traced rollouts equal stitch's with
+    the clip, and a tight box changes them (they differ from the unclipped ones)."""
     from stitch_jax.diffusion.sampler import SamplerConfig
 
     diff = make_diffusion(T=T, D=D)
@@ -127,9 +127,9 @@ def test_traced_stitch_reproduces_the_clipped_sampler():
     bounds = jnp.asarray([[-1.0, -2.0, -1.0], [3.0, 0.0, 2.5]])
     traced = jax.jit(diagnose.trace_stitch, static_argnums=(3, 4, 5, 6, 7))(
         diff, init, key, T_GEN, score, None, guidance, terminate_high,
-        sampler=SamplerConfig(clip_denoised=True, x0_bounds=bounds))[0]
+        sampler=SamplerConfig(clip_denoised=True), x0_bounds=bounds)[0]
     clipped = stitch(diff, init, key, T_GEN, score, None, guidance, terminate_high,
-                     sampler=SamplerConfig(clip_denoised=True, x0_bounds=bounds))
+                     sampler=SamplerConfig(clip_denoised=True), x0_bounds=bounds)
     np.testing.assert_allclose(traced.states, clipped.states, atol=1e-5)
     np.testing.assert_allclose(traced.actions, clipped.actions, atol=1e-5)
     unclipped = stitch(diff, init, key, T_GEN, score, None, guidance, terminate_high)

@@ -241,29 +241,36 @@ def test_clip_denoised_keeps_every_generated_entry_in_the_box(sampler):
     cond = jnp.asarray(np.random.default_rng(2).normal(0, 1, (n, S)), jnp.float32)
     lo, hi = NORM.unnormalize(jnp.asarray(MU0 - S0)), NORM.unnormalize(jnp.asarray(MU0 + S0))
     diff, key, unguided = make_diffusion(), jax.random.PRNGKey(5), GuidanceConfig.unguided()
-    clipped = sample(diff, cond, key, None, None, unguided, sampler=sampler.replace(x0_bounds=np.stack([lo, hi])))
+    clipped = sample(diff, cond, key, None, None, unguided, sampler=sampler, x0_bounds=np.stack([lo, hi]))
     free = sample(diff, cond, key, None, None, unguided, sampler=sampler.replace(clip_denoised=False))
     z = np.asarray(NORM.normalize(clipped))[:, 1:]
     assert np.all(z >= MU0 - S0 - 1e-4) and np.all(z <= MU0 + S0 + 1e-4)
     outside = np.mean(np.abs(np.asarray(NORM.normalize(free))[:, 1:] - MU0) > S0)
     assert 0.2 < outside < 0.45, outside
     wide = np.stack([NORM.unnormalize(jnp.full(3, -1e3)), NORM.unnormalize(jnp.full(3, 1e3))])
-    np.testing.assert_allclose(sample(diff, cond, key, None, None, unguided, sampler=sampler.replace(x0_bounds=wide)),
+    np.testing.assert_allclose(sample(diff, cond, key, None, None, unguided, sampler=sampler, x0_bounds=wide),
                                free, rtol=1e-5, atol=1e-4)
 
 
-def test_clip_denoised_needs_bounds_of_the_right_shape():
-    cond = jnp.zeros((2, S))
-    with pytest.raises(ValueError, match="needs x0_bounds"):
-        sample_chunk(make_diffusion(), cond, jax.random.PRNGKey(0), None, None, GuidanceConfig.unguided(),
-                     sampler=SamplerConfig(clip_denoised=True))
-    with pytest.raises(ValueError, match=r"shape \(2, 3\)"):
-        sample_chunk(make_diffusion(), cond, jax.random.PRNGKey(0), None, None, GuidanceConfig.unguided(),
-                     sampler=SamplerConfig(clip_denoised=True, x0_bounds=jnp.zeros((2, 4))))
-    with pytest.raises(ValueError, match="lower <= upper"):
-        SamplerConfig(clip_denoised=True, x0_bounds=np.array([[1.0, 0, 0], [0.0, 1, 1]]))
-    with pytest.raises(ValueError, match=r"shape \[2, S\+A\]"):
-        SamplerConfig(clip_denoised=True, x0_bounds=np.zeros((3, 3)))
+def test_clip_denoised_needs_a_finite_ordered_box_of_the_right_shape():
+    """The clip box is an argument of the sampler: missing, of another shape, not finite, lower > upper, or given
+    without clip_denoised is a ValueError naming the problem, before anything is traced."""
+    cond, clip = jnp.zeros((2, S)), SamplerConfig(clip_denoised=True)
+    for sampler, bounds, match in [
+            (clip, None, r"needs x0_bounds of shape \(2, 3\)"),
+            (clip, jnp.zeros((2, 4)), r"must have shape \(2, 3\).*got \(2, 4\)"),
+            (clip, np.zeros((3, 3)), r"must have shape \(2, 3\).*got \(3, 3\)"),
+            (clip, np.array([[0.0, 0, 0], [1.0, np.inf, 1]]), r"finite; columns \[1\]"),
+            (clip, np.array([[0.0, 0, np.nan], [1.0, 1, 1]]), r"finite; columns \[2\]"),
+            (clip, np.array([[1.0, 0, 0], [0.0, 1, 1]]), r"lower <= upper.*columns \[0\]"),
+            (SamplerConfig(), np.zeros((2, 3)), "clip_denoised is off")]:
+        with pytest.raises(ValueError, match=match):
+            sample_chunk(make_diffusion(), cond, jax.random.PRNGKey(0), None, None, GuidanceConfig.unguided(),
+                         sampler=sampler, x0_bounds=bounds)
+    with pytest.raises(ValueError, match="fitted by StitchOPE.fit"):
+        SamplerConfig.from_dict({"clip_denoised": True, "x0_bounds": [[0.0], [1.0]]})
+    with pytest.raises(TypeError, match="x0_bounds"):
+        SamplerConfig(clip_denoised=True, x0_bounds=np.zeros((2, 3)))
 
 
 def _guided_action_mean(D, shift):

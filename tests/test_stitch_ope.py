@@ -199,10 +199,11 @@ def test_fit_uses_dataset_episode_starts_without_a_task(unet_estimator):
                       reward=lambda o, a: o[..., 0], behavior=est.behavior, T_gen=5)
 
 
-def test_fit_fills_the_x0_clip_box_from_the_dataset(unet_estimator):
-    """`sampler.clip_denoised` without bounds: fit sets them to the per-column range of the logged rows (states
-    over observations and next observations, actions over actions); the estimator runs and construction without
-    bounds is an error."""
+def test_fit_stores_the_dataset_box_on_the_estimator(unet_estimator):
+    """`sampler.clip_denoised` without bounds: fit stores the per-column range of the logged rows (states over
+    observations and next observations, actions over actions) as the estimator's `x0_bounds`, not in the sampler;
+    the estimator runs; construction without bounds, or with a bad box, is an error; without the clip there is
+    no box."""
     est, _, _ = unet_estimator
     obs = np.array([[0.0, 1, 2], [3, -4, 5], [1, 1, 1]], np.float32)
     next_obs = np.array([[9.0, 1, 2], [0, 0, 0], [1, 1, -7]], np.float32)
@@ -211,9 +212,19 @@ def test_fit_fills_the_x0_clip_box_from_the_dataset(unet_estimator):
     fitted = StitchOPE.fit(data, est.target_policy, jax.random.PRNGKey(0), diffusion=est.diffusion,
                            reward=lambda o, a: o[..., 0], behavior=est.behavior, T_gen=5, progress=False,
                            sampler=SamplerConfig(clip_denoised=True))
-    np.testing.assert_array_equal(fitted.sampler.x0_bounds, [[0, -4, -7, -0.25], [9, 1, 5, 0.5]])
+    np.testing.assert_array_equal(fitted.x0_bounds, [[0, -4, -7, -0.25], [9, 1, 5, 0.5]])
+    assert fitted.x0_bounds.dtype == np.float32 and fitted.sampler == SamplerConfig(clip_denoised=True)
+    assert est.x0_bounds is None
     values = fitted.estimate(fitted.target_policy.init_stack(jax.random.PRNGKey(1), 2), jax.random.PRNGKey(2))
     assert values.shape == (1, 2) and np.isfinite(values).all()
+
+    def build(**kwargs):
+        return StitchOPE(est.diffusion, TrueReward(lambda o, a: o[..., 0]), est.target_policy,
+                         behavior=est.behavior, T_gen=5, init_states=obs, **kwargs)
+
     with pytest.raises(ValueError, match=r"clip_denoised needs x0_bounds of shape \(2, 4\)"):
-        StitchOPE(est.diffusion, TrueReward(lambda o, a: o[..., 0]), est.target_policy, behavior=est.behavior,
-                  T_gen=5, init_states=obs, sampler=SamplerConfig(clip_denoised=True))
+        build(sampler=SamplerConfig(clip_denoised=True))
+    with pytest.raises(ValueError, match=r"lower <= upper.*columns \[3\]"):
+        build(sampler=SamplerConfig(clip_denoised=True), x0_bounds=[[0, 0, 0, 1.0], [1, 1, 1, 0.0]])
+    with pytest.raises(ValueError, match="clip_denoised is off"):
+        build(x0_bounds=fitted.x0_bounds)

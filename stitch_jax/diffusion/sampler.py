@@ -22,12 +22,13 @@ the step's inputs -> a `SamplerStep`), and `sample_chunk` scans one of them. `sa
 also returns `fn(step)` of every step, stacked along a leading `[K]` axis (Diffuser's `return_chain`, with the
 record chosen by the caller), so a diagnosis reads the sampler's own steps instead of a copy of them.
 
-x̂₀ clipping (`SamplerConfig(clip_denoised=True, x0_bounds=[lo, hi])`, issue #12; off by default, as in the
-reference's `clip_denoised=False`): at every step the denoiser's clean estimate x̂₀ is clipped, per column, to the
-box [lo, hi] (raw units `[2, S+A]`, in practice the dataset's range: `StitchOPE.fit` fills it in) before μ is
-formed, and in DDIM ε̂ is recomputed from the clipped x̂₀. It is the DDPM sampler's x̂₀ clip (Ho et al. 2020,
-§3.3, to the data's [−1, 1]), with the data's box in place of [−1, 1]: a generated state cannot leave the range
-of the logged states, so an out-of-range window cannot condition the next chunk and compound.
+x̂₀ clipping (`SamplerConfig(clip_denoised=True)` with `x0_bounds=[lo, hi]` given to the sampling function; off by
+default, as in the reference's `clip_denoised=False`): at every step the denoiser's clean estimate x̂₀ is clipped,
+per column, to the box [lo, hi] (raw units `[2, S+A]`, in practice the dataset's range: `StitchOPE.fit` fits it)
+before μ is formed, and in DDIM ε̂ is recomputed from the clipped x̂₀. It is the DDPM sampler's x̂₀ clip (Ho et al.
+2020, §3.3, to the data's [−1, 1]), with the data's box in place of [−1, 1]: a generated state cannot leave the range
+of the logged states, so an out-of-range window cannot condition the next chunk and compound. The switch is a
+setting, the box is data: `check_x0_bounds` checks the pair.
 """
 
 import contextlib
@@ -58,10 +59,10 @@ class SamplerConfig(DictConfig):
 
     method: "ddpm" (ancestral sampling over all D training steps, the default) or "ddim". steps: the number K of
     DDIM steps (1 ≤ K ≤ D), None = all D; "ddpm" takes None only. eta: DDIM noise scale in [0, 1] (0:
-    deterministic; 1 with K = D: DDPM); "ddpm" takes 0 only. clip_denoised (static): clip x̂₀ to `x0_bounds`
-    (traced, raw units `[2, S+A]`: row 0 the lower, row 1 the upper bound per column; see the module doc).
+    deterministic; 1 with K = D: DDPM); "ddpm" takes 0 only. clip_denoised (static): clip x̂₀ to the box
+    `x0_bounds` that the sampling function is given (see the module doc).
     matmul_dtype (static): the operand type of the denoiser's matmuls while sampling ("float32", the default, or
-    "bfloat16": bfloat16 operands, float32 accumulation; issue #13). The parameters stay float32.
+    "bfloat16": bfloat16 operands, float32 accumulation). The parameters stay float32.
     matmul_precision (static): the precision of every float32 matmul and convolution of the chunk (the denoiser's
     and the scores'): "default" (XLA's default, which on recent NVIDIA GPUs may run float32 products as TF32) or
     "highest" (full float32, `jax.default_matmul_precision("highest")` around the chunk; with matmul_dtype
@@ -72,7 +73,6 @@ class SamplerConfig(DictConfig):
     steps: int | None = struct.field(pytree_node=False, default=None)
     eta: float = 0.0
     clip_denoised: bool = struct.field(pytree_node=False, default=False)
-    x0_bounds: jnp.ndarray | None = None
     matmul_dtype: str = struct.field(pytree_node=False, default="float32")
     matmul_precision: str = struct.field(pytree_node=False, default="default")
 
@@ -103,37 +103,14 @@ class SamplerConfig(DictConfig):
                              f"matmul_dtype={self.matmul_dtype!r}")
         if not isinstance(self.clip_denoised, bool):
             raise TypeError(f"SamplerConfig.clip_denoised must be a bool, got {self.clip_denoised!r}")
-        if self.x0_bounds is not None and isinstance(self.x0_bounds, (np.ndarray, list, tuple)):  # not when traced
-            bounds = np.asarray(self.x0_bounds, np.float64)
-            if bounds.ndim != 2 or bounds.shape[0] != 2:
-                raise ValueError(f"SamplerConfig.x0_bounds must have shape [2, S+A] (lower, upper), got "
-                                 f"{bounds.shape}")
-            if not np.isfinite(bounds).all() or (bounds[0] > bounds[1]).any():
-                raise ValueError("SamplerConfig.x0_bounds must be finite with lower <= upper in every column")
-
-    def to_dict(self) -> dict:
-        """JSON-ready fields; x0_bounds as nested lists."""
-        d = super().to_dict()
-        d["x0_bounds"] = None if self.x0_bounds is None else np.asarray(self.x0_bounds).tolist()
-        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "SamplerConfig":
-        d = dict(d)
-        if d.get("x0_bounds") is not None:
-            d["x0_bounds"] = np.asarray(d["x0_bounds"], np.float32)
+        if isinstance(d, dict) and "x0_bounds" in d:
+            raise ValueError("SamplerConfig has no x0_bounds field: the x̂₀ clip box is fitted by StitchOPE.fit from "
+                             "the dataset (or passed to the sampling function as x0_bounds=); the config keeps only "
+                             "the switch clip_denoised")
         return super().from_dict(d)
-
-    def check_bounds(self, transition_dim: int) -> None:
-        """With `clip_denoised`, ValueError unless `x0_bounds` is given with shape (2, transition_dim = S+A)."""
-        if not self.clip_denoised:
-            return
-        if self.x0_bounds is None:
-            raise ValueError(f"SamplerConfig.clip_denoised needs x0_bounds of shape (2, {transition_dim}) (raw units; "
-                             "StitchOPE.fit fills them in from the dataset)")
-        if tuple(jnp.shape(self.x0_bounds)) != (2, transition_dim):
-            raise ValueError(f"SamplerConfig.x0_bounds must have shape (2, {transition_dim}) (lower, upper per S+A "
-                             f"column), got {tuple(jnp.shape(self.x0_bounds))}")
 
     def n_steps(self, n_diffusion_steps: int) -> int:
         """Denoiser calls per chunk for a model of D = `n_diffusion_steps` training steps; ValueError if K > D."""
@@ -143,6 +120,33 @@ class SamplerConfig(DictConfig):
             raise ValueError(f"SamplerConfig.steps={self.steps} exceeds the denoiser's n_diffusion_steps = "
                              f"{n_diffusion_steps}")
         return self.steps
+
+
+def check_x0_bounds(x0_bounds, sampler: SamplerConfig, transition_dim: int):
+    """The x̂₀ clip box for `sampler`: float32 `[2, transition_dim = S+A]` (raw units, row 0 the lower and row 1 the
+    upper bound per column) with `clip_denoised`, None without. ValueError when `clip_denoised` has no box, the box
+    has another shape, a concrete box is not finite or has lower > upper somewhere, or a box comes without
+    `clip_denoised` (it would be ignored)."""
+    if not sampler.clip_denoised:
+        if x0_bounds is not None:
+            raise ValueError("x0_bounds given but SamplerConfig.clip_denoised is off: the box would be ignored; pass "
+                             "SamplerConfig(clip_denoised=True) or no x0_bounds")
+        return None
+    if x0_bounds is None:
+        raise ValueError(f"SamplerConfig.clip_denoised needs x0_bounds of shape (2, {transition_dim}) (raw units; "
+                         "StitchOPE.fit takes them from the dataset)")
+    if tuple(np.shape(x0_bounds)) != (2, transition_dim):
+        raise ValueError(f"x0_bounds must have shape (2, {transition_dim}) (lower, upper per S+A column), got "
+                         f"{tuple(np.shape(x0_bounds))}")
+    if not isinstance(x0_bounds, jax.core.Tracer):
+        bounds = np.asarray(x0_bounds, np.float64)
+        if not np.isfinite(bounds).all():
+            raise ValueError(f"x0_bounds must be finite; columns "
+                             f"{np.flatnonzero(~np.isfinite(bounds).all(0)).tolist()} are not")
+        if (bounds[0] > bounds[1]).any():
+            raise ValueError(f"x0_bounds must have lower <= upper in every column; columns "
+                             f"{np.flatnonzero(bounds[0] > bounds[1]).tolist()} have lower > upper")
+    return jnp.asarray(x0_bounds, jnp.float32)
 
 
 def _check_cond_states(cond_states, obs_dim: int):
@@ -237,15 +241,16 @@ def ddim_step(ctx: ChunkContext, x, step: DDIMSteps, weight, noise) -> SamplerSt
 
 
 def sample_chunk(diffusion, cond_states, key, target_score: Score | None, behavior_score: Score | None,
-                 guidance: GuidanceConfig, *, sampler: SamplerConfig | None = None, unroll: int = 1,
-                 record: Callable[[SamplerStep], Any] | None = None):
+                 guidance: GuidanceConfig, *, sampler: SamplerConfig | None = None, x0_bounds=None,
+                 unroll: int = 1, record: Callable[[SamplerStep], Any] | None = None):
     """Sample n windows `[n, T, S+A]` in raw units, row 0's state fixed to `cond_states [n, S]` (raw).
 
     `diffusion` is a TrainedDiffusion (config.horizon T, config.n_diffusion_steps D, config.predict_epsilon,
     obs_dim S, act_dim A, params, schedule, normalizer over S+A, model). Scores take raw `(obs [..., S],
     act [..., A])` and return `[..., A]`; they are not called when `guidance.k_guide == 0`. `sampler` (default
-    DDPM) picks the reverse process (`ddpm_step` or `ddim_step`, scanned); `unroll` is passed to the scan over its
-    K steps. All the chunk's noise is one draw `[K+1, n, T, S+A]` from `key` (`sample_chunk_from_noise`).
+    DDPM) picks the reverse process (`ddpm_step` or `ddim_step`, scanned); `x0_bounds [2, S+A]` (raw units) is the
+    x̂₀ clip box, needed with `sampler.clip_denoised` and only then (`check_x0_bounds`); `unroll` is passed to the
+    scan over its K steps. All the chunk's noise is one draw `[K+1, n, T, S+A]` from `key` (`sample_chunk_from_noise`).
     Jittable and vmappable; the same key gives the same windows.
 
     `record(step: SamplerStep) -> pytree`, evaluated inside the scan at every step: returns `(windows, records)`
@@ -259,12 +264,12 @@ def sample_chunk(diffusion, cond_states, key, target_score: Score | None, behavi
     # all the chunk's noise in one draw, so the scan body launches no random-number kernels
     noise = jax.random.normal(key, shape, jnp.float32)
     return sample_chunk_from_noise(diffusion, cond_states, noise, target_score, behavior_score, guidance,
-                                   sampler=sampler, unroll=unroll, record=record)
+                                   sampler=sampler, x0_bounds=x0_bounds, unroll=unroll, record=record)
 
 
 def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score | None, behavior_score: Score | None,
-                            guidance: GuidanceConfig, *, sampler: SamplerConfig | None = None, unroll: int = 1,
-                            record: Callable[[SamplerStep], Any] | None = None):
+                            guidance: GuidanceConfig, *, sampler: SamplerConfig | None = None, x0_bounds=None,
+                            unroll: int = 1, record: Callable[[SamplerStep], Any] | None = None):
     """`sample_chunk` with its noise given: `noise [K+1, n, T, S+A]`, row 0 the initial x, row k the k-th step's."""
     sampler = SamplerConfig() if sampler is None else sampler
     if record is not None and not callable(record):
@@ -287,10 +292,8 @@ def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score |
         raise ValueError(f"noise must have shape {(K + 1, n, T, S + A)} (steps + 1, n, T, S + A), got "
                          f"{tuple(noise.shape)}")
     normalizer = diffusion.normalizer
-    x0_clip = None
-    if sampler.clip_denoised:
-        sampler.check_bounds(S + A)
-        x0_clip = normalizer.normalize(jnp.asarray(sampler.x0_bounds, jnp.float32))
+    x0_bounds = check_x0_bounds(x0_bounds, sampler, S + A)
+    x0_clip = None if x0_bounds is None else normalizer.normalize(x0_bounds)
     cond = normalizer.take(0, S).normalize(cond_states)
     model = diffusion.model
     if sampler.matmul_dtype != "float32":

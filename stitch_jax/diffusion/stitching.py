@@ -43,11 +43,12 @@ def num_chunks(T_gen: int, horizon: int) -> int:
 
 def stitch(diffusion, init_states, key, T_gen: int, target_score: Score | None, behavior_score: Score | None,
            guidance: GuidanceConfig, is_terminal: Callable | None = None, *, sampler: SamplerConfig | None = None,
-           unroll: int = 1, record: Callable[[SamplerStep], Any] | None = None):
+           x0_bounds=None, unroll: int = 1, record: Callable[[SamplerStep], Any] | None = None):
     """Stitch `N = init_states.shape[0]` rollouts of T_gen rows from raw initial states `[N, S]` -> Rollouts.
 
-    `is_terminal(obs [..., S]) -> bool [...]` on raw states, or None (never terminates). Scores, `guidance` and
-    `sampler` (default DDPM) as in `sample_chunk`; `unroll` is passed to the denoising scan. Jittable and
+    `is_terminal(obs [..., S]) -> bool [...]` on raw states, or None (never terminates). Scores, `guidance`,
+    `sampler` (default DDPM) and `x0_bounds` (the x̂₀ clip box `[2, S+A]`, raw units, with `sampler.clip_denoised`
+    only) as in `sample_chunk`; `unroll` is passed to the denoising scan. Jittable and
     vmappable (T_gen static).
 
     `record` as in `sample_chunk`: returns `(rollouts, records)` with every chunk's records stacked `[C, K, ...]`
@@ -68,7 +69,7 @@ def stitch(diffusion, init_states, key, T_gen: int, target_score: Score | None, 
     def chunk(carry, chunk_key):
         cond, alive = carry
         window = sample_chunk(diffusion, cond, chunk_key, target_score, behavior_score, guidance, sampler=sampler,
-                              unroll=unroll, record=record)
+                              x0_bounds=x0_bounds, unroll=unroll, record=record)
         window, records = (window, None) if record is None else window
         rows = window[:, :T - 1]
         if is_terminal is None:

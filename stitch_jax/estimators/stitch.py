@@ -31,7 +31,7 @@ import numpy as np
 from stitch_jax.data.normalize import Normalizer
 from stitch_jax.diffusion.config import DiffusionConfig
 from stitch_jax.diffusion.guidance import GuidanceConfig
-from stitch_jax.diffusion.sampler import SamplerConfig
+from stitch_jax.diffusion.sampler import SamplerConfig, check_x0_bounds
 from stitch_jax.diffusion.stitching import Rollouts, discounted_returns, stitch
 from stitch_jax.envs.registry import TERMINATIONS, reference_is_terminal
 from stitch_jax.estimators.base import BatchedEstimator
@@ -79,8 +79,10 @@ class StitchOPE(BatchedEstimator):
     sampler: SamplerConfig (default
     DDPM over all D steps; `SamplerConfig(method="ddim", steps=K, eta=0.0)` for K denoiser calls per chunk, the
     guidance rescaled to the step size as `stitch_jax.diffusion.guidance` says; `clip_denoised=True` clips x̂₀ to
-    `x0_bounds`, which `fit` sets to the dataset's per-column range). unroll: unroll of the
-    denoising scan (performance only).
+    `x0_bounds`). x0_bounds: the x̂₀ clip box `[2, S+A]` (raw units, lower and upper per column), needed with
+    `sampler.clip_denoised` and only then (`check_x0_bounds`); `fit` sets it to the dataset's per-column range;
+    kept as `self.x0_bounds` (fitted state, float32, None without the clip). unroll: unroll of the denoising scan
+    (performance only).
 
     Settings are fixed at construction, except `guidance`, `sampler` and `gamma`, which are passed to the compiled
     program on every call: a new `gamma`, new guidance numbers or a new `sampler.eta` reuse it, new guidance
@@ -96,7 +98,7 @@ class StitchOPE(BatchedEstimator):
                  T_gen: int | None = None, n_samples: int = 50, gamma: float | None = None,
                  score_mode: str = "autodiff", behavior_score_mode: str | None = None, task=None,
                  init_states=None, is_terminal: Callable | None = None, returns: str = "full",
-                 sampler: SamplerConfig | None = None, termination_model=None, unroll: int = 1,
+                 sampler: SamplerConfig | None = None, x0_bounds=None, termination_model=None, unroll: int = 1,
                  termination: str = "task"):
         S, A = diffusion.obs_dim, diffusion.act_dim
         self.guidance = GuidanceConfig.d4rl() if guidance is None else guidance
@@ -106,7 +108,7 @@ class StitchOPE(BatchedEstimator):
         if not isinstance(self.sampler, SamplerConfig):
             raise TypeError(f"sampler must be a SamplerConfig, got {type(self.sampler).__name__}")
         self.sampler.n_steps(diffusion.config.n_diffusion_steps)
-        self.sampler.check_bounds(S + A)
+        self.x0_bounds = check_x0_bounds(x0_bounds, self.sampler, S + A)
         for who, policy in (("target_policy", target_policy), ("behavior policy", behavior and behavior[0])):
             if policy is not None and (policy.obs_dim, policy.act_dim) != (S, A):
                 raise ValueError(f"{who} has obs_dim/act_dim {(policy.obs_dim, policy.act_dim)}, the diffusion "
@@ -187,8 +189,10 @@ class StitchOPE(BatchedEstimator):
         initial states are the dataset's episode-start observations. preset: None, or a preset's name ("original")
         or StitchPreset, whose keywords and config fields are set (conflicting explicit ones are a ValueError;
         `stitch_jax.estimators.stitch_preset`). `learned_termination=True` fits a `TerminationModel` on the logged
-        terminal flags (`termination_kwargs` go to its fit) and passes it as `termination_model`. Other keywords go
-        to `StitchOPE(...)`.
+        terminal flags (`termination_kwargs` go to its fit) and passes it as `termination_model`. With
+        `sampler.clip_denoised` and no `x0_bounds`, the x̂₀ clip box is the dataset's per-column range
+        (`Normalizer.column_bounds`: states over observations and next observations). Other keywords go to
+        `StitchOPE(...)`.
         """
         guidance = GuidanceConfig.d4rl() if guidance is None else guidance
         if preset is not None:
@@ -232,14 +236,14 @@ class StitchOPE(BatchedEstimator):
         if task is None:
             kwargs.setdefault("init_states", transitions.observations[transitions.episode_starts()])
         sampler = kwargs.get("sampler")
-        if sampler is not None and sampler.clip_denoised and sampler.x0_bounds is None:
-            kwargs["sampler"] = sampler.replace(x0_bounds=Normalizer.column_bounds(transitions))
+        if sampler is not None and sampler.clip_denoised and kwargs.get("x0_bounds") is None:
+            kwargs["x0_bounds"] = Normalizer.column_bounds(transitions)
         return cls(diffusion, reward, target_policy, behavior=behavior, guidance=guidance, task=task, **kwargs)
 
     # ------------------------------------------------------------------ the per-(trial, policy) program
     def model_tree(self):
         return (self.diffusion, self.reward, None if self.behavior is None else self.behavior[1], self.init_states,
-                self.termination_model)
+                self.termination_model, self.x0_bounds)
 
     def dynamic_args(self):
         """Guidance numbers, the sampler's eta and γ, float32 on every call: new values reuse the compiled program."""
@@ -264,13 +268,19 @@ class StitchOPE(BatchedEstimator):
                 return score(self.behavior[0], behavior_params, obs, act, mode=self.behavior_score_mode)
         return init, k_stitch, target_score, behavior_score
 
+    def clip_box(self, models, sampler: SamplerConfig):
+        """The x̂₀ clip box `stitch` gets: the fitted `x0_bounds [2, S+A]` (from `models`) when `sampler` clips,
+        else None."""
+        return models[5] if sampler.clip_denoised else None
+
     def _one(self, models, dynamic, params, key):
         """Per-sample returns [N], first non-finite step [] (T_gen if none) and rollouts of one policy and key."""
         diffusion, reward = models[:2]
         guidance, sampler, gamma = dynamic
         init, k_stitch, target_score, behavior_score = self.stitch_inputs(models, params, key)
         rollouts = stitch(diffusion, init, k_stitch, self.T_gen, target_score, behavior_score, guidance,
-                          self.is_terminal, sampler=sampler, unroll=self.unroll)
+                          self.is_terminal, sampler=sampler, x0_bounds=self.clip_box(models, sampler),
+                          unroll=self.unroll)
         rewards = reward.predict(rollouts.states, rollouts.actions)
         termination_model = models[4]
         if termination_model is not None:
