@@ -6,8 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from stitch_jax.data import (Normalizer, Transitions, gather_windows, pad_terminal_episodes, training_windows,
-                             window_starts)
+from stitch_jax.data import Normalizer, Transitions, gather_windows, window_starts
 
 
 def make(lengths, flags, S=2, A=1):
@@ -62,28 +61,6 @@ def test_gather_windows_rows_are_state_then_action_and_jit():
     assert w.shape == (2, 3, 3)
     np.testing.assert_array_equal(w[1, 0], np.concatenate([tr.observations[3], tr.actions[3]]))
     np.testing.assert_array_equal(w[1, 2], np.concatenate([tr.observations[5], tr.actions[5]]))
-
-
-def test_terminal_padding_runs_windows_into_the_terminal_state_and_not_past_timeouts():
-    tr = make([4, 2, 5, 3], ["terminal", "timeout", "terminal", None])
-    padded, is_padding = pad_terminal_episodes(tr, 2)
-    # the two terminal episodes get 2 rows each, holding their terminal state (next_observations of the last row)
-    assert len(padded) == len(tr) + 4 and is_padding.sum() == 4
-    np.testing.assert_array_equal(padded.observations[4:6], [tr.next_observations[3]] * 2)
-    np.testing.assert_array_equal(padded.observations[~is_padding], tr.observations)
-    np.testing.assert_array_equal(padded.actions[is_padding], 0.0)
-    np.testing.assert_array_equal(padded.rewards[is_padding], 0.0)
-    np.testing.assert_array_equal(padded.episodes().lengths, [6, 2, 7, 3])  # the padding is inside its episode
-    rows, starts = training_windows(tr, T=3, terminal_padding=True)
-    # episode 0: starts 0..3 (start 3 = its last real row, then the terminal state twice); the timeout episode
-    # (2 rows) stays too short; episode 2: starts at each of its 5 real rows; the unflagged last one: 1 window
-    np.testing.assert_array_equal(starts, [0, 1, 2, 3, 8, 9, 10, 11, 12, 15])
-    w = np.asarray(gather_windows(rows, jnp.asarray(starts), 3))
-    np.testing.assert_array_equal(w[3, :, :2], [tr.observations[3], tr.next_observations[3], tr.next_observations[3]])
-    np.testing.assert_array_equal(w[3, :, 2], [tr.actions[3, 0], 0.0, 0.0])
-    off_rows, off_starts = training_windows(tr, T=3)
-    assert off_rows is tr
-    np.testing.assert_array_equal(off_starts, window_starts(tr, T=3))
 
 
 def test_no_window_fits_is_a_clear_error():

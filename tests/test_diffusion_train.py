@@ -180,8 +180,6 @@ def test_resume_mismatches_raise(run, data):
     run_dir, _ = run
     with pytest.raises(ValueError, match="learning_rate"):
         train_diffusion(CONFIG.replace(learning_rate=1e-3), data, KEY, run_dir=run_dir, resume=True)
-    with pytest.raises(ValueError, match="terminal_padding"):
-        train_diffusion(CONFIG.replace(terminal_padding=True), data, KEY, run_dir=run_dir, resume=True)
     with pytest.raises(ValueError, match="different key"):
         train_diffusion(CONFIG, data, jax.random.PRNGKey(7), run_dir=run_dir, resume=True)
     with pytest.raises(ValueError, match="different data"):
@@ -194,6 +192,25 @@ def test_resume_mismatches_raise(run, data):
         train_diffusion(CONFIG, wide, KEY, run_dir=run_dir, resume=True)
 
 
+def test_a_checkpoint_recording_terminal_padding_loads_only_when_it_was_off(run, tmp_path):
+    """Checkpoint metadata may record `terminal_padding`: False (the windows trained on here) loads as without it,
+    True is an error naming it."""
+    import shutil
+
+    run_dir, trained = run
+    for padded in (False, True):
+        copy = tmp_path / f"padded_{padded}"
+        shutil.copytree(run_dir, copy)
+        config_file = latest_checkpoint(copy) / "config.json"
+        meta = json.loads(config_file.read_text())
+        config_file.write_text(json.dumps({**meta, "diffusion": {**meta["diffusion"], "terminal_padding": padded}}))
+        if padded:
+            with pytest.raises(ValueError, match="trained with terminal_padding=True"):
+                load_trained_diffusion(copy)
+        else:
+            assert load_trained_diffusion(copy).config == trained.config
+
+
 @pytest.mark.parametrize("changes, match", [
     (dict(horizon=6, dim_mults=(1, 2, 4)), "divisible"),
     (dict(horizon=1, dim_mults=(1,)), "horizon"),
@@ -202,7 +219,6 @@ def test_resume_mismatches_raise(run, data):
     (dict(batch_size=0), "batch_size"),
     (dict(learning_rate=-1.0), "learning_rate"),
     (dict(predict_epsilon=1), "predict_epsilon"),
-    (dict(terminal_padding="yes"), "terminal_padding"),
     (dict(steps=1.5), "steps"),
     (dict(dim=12), "divisible by 8"),
     (dict(conv="fft"), "conv"),
@@ -221,6 +237,8 @@ def test_config_dict_and_json_round_trip(tmp_path):
         DiffusionConfig.from_json(path)
     path.write_text(json.dumps(d))
     assert DiffusionConfig.from_json(path) == CONFIG
+    with pytest.raises(ValueError, match=r"unknown DiffusionConfig fields \['terminal_padding'\]"):
+        DiffusionConfig.from_dict({**d, "terminal_padding": False})
 
 
 def test_config_file_without_data_raises(tmp_path):

@@ -284,15 +284,15 @@ def original_window_starts(transitions, T, stride):
     ([9, 7, 12, 5], ["timeout", "terminal", "timeout", "timeout"], 2, 3, [0, 3, 6, 9, 12, 16, 19, 22, 25, 28]),
 ])
 def test_reference_windows_drop_every_window_holding_a_flag(lengths, flags, T, stride, expected):
-    from stitch_jax.data.windows import reference_window_starts, training_windows, window_starts
+    from stitch_jax.data.windows import reference_window_starts, training_window_starts, window_starts
 
     data = flagged_transitions(lengths, flags)
     starts = reference_window_starts(data, T, stride)
     assert starts.dtype == np.int32
     np.testing.assert_array_equal(starts, expected)
     np.testing.assert_array_equal(starts, original_window_starts(data, T, stride))
-    np.testing.assert_array_equal(training_windows(data, T, stride, rule="reference")[1], expected)
-    np.testing.assert_array_equal(training_windows(data, T, stride)[1], window_starts(data, T, stride))
+    np.testing.assert_array_equal(training_window_starts(data, T, stride, rule="reference"), expected)
+    np.testing.assert_array_equal(training_window_starts(data, T, stride), window_starts(data, T, stride))
     assert len(window_starts(data, T, stride)) > len(expected)  # the default keeps windows ending on a flag
 
 
@@ -306,8 +306,6 @@ def test_the_window_rule_is_a_diffusion_config_field_that_training_uses():
     assert DiffusionConfig.from_dict(CONFIG.to_dict()).windows == "reference"
     with pytest.raises(ValueError, match="windows must be one of"):
         DiffusionConfig(windows="inside")
-    with pytest.raises(ValueError, match="terminal_padding runs windows into the fall"):
-        DiffusionConfig(windows="reference", terminal_padding=True)
 
 
 # ------------------------------------------------------------------ returns, termination
@@ -438,7 +436,7 @@ def test_preset_is_plain_data_with_every_switch():
                      "returns": "reference", "reward": "reference"},
         "guidance": {"condition_first": False},
         "sampler": {"clip_denoised": False, "matmul_precision": "highest"},
-        "diffusion": {"windows": "reference", "terminal_padding": False}}
+        "diffusion": {"windows": "reference"}}
     json.dumps(ORIGINAL.to_dict())
     with pytest.raises(ValueError, match="unknown StitchOPE preset 'paper'; known: original"):
         get_preset("paper")
@@ -467,8 +465,6 @@ def test_fit_with_the_preset_sets_every_switch_and_conflicts_are_errors():
         fit(reward="true")
     with pytest.raises(ValueError, match=r"sets SamplerConfig.clip_denoised=False, but clip_denoised=True"):
         fit(sampler=SamplerConfig(clip_denoised=True))
-    with pytest.raises(ValueError, match=r"sets DiffusionConfig.terminal_padding=False"):
-        fit(diffusion=DiffusionConfig(terminal_padding=True))
     with pytest.raises(ValueError, match="needs a denoiser trained with windows='reference'; the one given was "
                                          "trained with windows='episode'"):
         fit(diffusion=pendulum_denoiser("episode"))
@@ -493,7 +489,7 @@ def test_the_eval_config_key_reaches_the_fit_and_the_denoiser_trained_by_the_run
                 "guidance": {"action_scale": 0.2}, "sampler": {"method": "ddpm"}}
     kwargs, _ = runner.fit_keywords("stitch", settings, None, 0, tmp_path / "stitch", False)
     assert kwargs["preset"] == "original" and kwargs["diffusion"] == "trained"
-    assert trained[0].windows == "reference" and trained[0].steps == 2 and not trained[0].terminal_padding
+    assert trained[0].windows == "reference" and trained[0].steps == 2
     assert kwargs["guidance"].action_scale == 0.2 and kwargs["sampler"] == SamplerConfig()
     kwargs, _ = runner.fit_keywords("stitch", {"diffusion": str(config_file)}, None, 0, tmp_path / "plain", False)
     assert trained[1].windows == "episode" and "preset" not in kwargs

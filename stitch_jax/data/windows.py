@@ -76,47 +76,11 @@ def gather_windows(transitions: Transitions, starts, T: int):
         [jnp.asarray(transitions.observations)[index], jnp.asarray(transitions.actions)[index]], axis=-1)
 
 
-def pad_terminal_episodes(transitions: Transitions, rows: int) -> tuple[Transitions, np.ndarray]:
-    """Every episode that ends in a terminal (a fall, not a timeout) followed by `rows` absorbing rows: the
-    terminal state (its last transition's next observation) with zero actions and rewards. Returns the padded
-    transitions (episodes intact, the padding inside its episode) and `is_padding [N']` (bool).
-
-    Without it, a window's rows are only states from which the episode went on, so a model of them never generates
-    the state of a fall: the row of the terminal state is what teaches it (absorbing states: Kostrikov et al.,
-    "Discriminator-Actor-Critic", ICLR 2019).
-    """
-    rows = positive_int(rows, "terminal padding rows")
-    terminal = transitions.terminals
-    counts = 1 + rows * terminal.astype(np.int64)
-    source = np.repeat(np.arange(len(transitions)), counts)
-    position = np.arange(source.size) - (np.cumsum(counts) - counts)[source]  # 0 = the real row, 1.. = padding
-    is_padding = position > 0
-    padded = Transitions(
-        observations=np.where(is_padding[:, None], transitions.next_observations[source],
-                              transitions.observations[source]),
-        actions=np.where(is_padding[:, None], 0.0, transitions.actions[source]),
-        rewards=np.where(is_padding, 0.0, transitions.rewards[source]),
-        next_observations=transitions.next_observations[source],
-        terminals=terminal[source] & (position == rows),
-        timeouts=transitions.timeouts[source] & ~terminal[source])
-    return padded, is_padding
-
-
-def training_windows(transitions: Transitions, T: int, stride: int = 1, terminal_padding: bool = False,
-                     rule: str = "episode"):
-    """`(rows, starts [M])`: the transitions windows are gathered from and their window starts. `rule` (one of
-    `WINDOW_RULES`, see the module doc) picks the starts. With `terminal_padding` ("episode" rule only), episodes
-    that end in a terminal get T − 1 absorbing rows (`pad_terminal_episodes`), so a window may run past the fall;
-    every window still starts on a real row (row 0 is the conditioning state)."""
+def training_window_starts(transitions: Transitions, T: int, stride: int = 1, rule: str = "episode") -> np.ndarray:
+    """`[M]` int32 starts of the training windows of T rows by `rule` (one of `WINDOW_RULES`, see the module doc):
+    `window_starts` for "episode", `reference_window_starts` for "reference"."""
     if rule not in WINDOW_RULES:
         raise ValueError(f"window rule must be one of {WINDOW_RULES}, got {rule!r}")
     if rule == "reference":
-        if terminal_padding:
-            raise ValueError("terminal padding runs windows into the fall, which the 'reference' window rule drops: "
-                             "use one or the other")
-        return transitions, reference_window_starts(transitions, T, stride)
-    if not terminal_padding:
-        return transitions, window_starts(transitions, T, stride)
-    padded, is_padding = pad_terminal_episodes(transitions, T - 1)
-    starts = window_starts(padded, T, stride)
-    return padded, starts[~is_padding[starts]]
+        return reference_window_starts(transitions, T, stride)
+    return window_starts(transitions, T, stride)

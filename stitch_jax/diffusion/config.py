@@ -27,9 +27,6 @@ class DiffusionConfig(DictConfig):
     "constant", "cosine" (to 0 at `steps`) or "half_cosine" (to lr/2 at `steps`: the reference's
     CosineAnnealingLR with T_max = 2 x training length), after `warmup_steps` of linear warm-up;
     batch_size, steps, ema_decay (0 = no EMA), seed; window_stride: stride between training windows;
-    terminal_padding: episodes that end in a terminal get T − 1 absorbing rows (the terminal state, zero actions)
-    so that windows run into the fall and the model learns to generate terminal states (False: the windows lie
-    inside the logged rows, today's behaviour; `stitch_jax.data.windows.pad_terminal_episodes`);
     windows: which windows are drawn, "episode" (every window inside one episode, the default) or "reference" (the
     original trainer's rule: windows holding a terminal or timeout flag are dropped; `stitch_jax.data.windows`).
     Execution only: block_steps (steps per jitted scan between progress updates), checkpoint_every (steps; 0 =
@@ -52,7 +49,6 @@ class DiffusionConfig(DictConfig):
     ema_decay: float = 0.995
     seed: int = 0
     window_stride: int = 1
-    terminal_padding: bool = False
     windows: str = "episode"
     block_steps: int = 1000
     checkpoint_every: int = 10_000
@@ -67,7 +63,7 @@ class DiffusionConfig(DictConfig):
             check_int(getattr(self, name), f"DiffusionConfig.{name}", minimum=1)
         for name in ("warmup_steps", "steps", "seed", "checkpoint_every"):
             check_int(getattr(self, name), f"DiffusionConfig.{name}", minimum=0)
-        for name in ("predict_epsilon", "attention", "terminal_padding"):
+        for name in ("predict_epsilon", "attention"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"DiffusionConfig.{name} must be a bool, got {getattr(self, name)!r}")
         for name in ("loss_discount", "learning_rate"):
@@ -82,9 +78,6 @@ class DiffusionConfig(DictConfig):
             raise ValueError(f"DiffusionConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if self.windows not in WINDOW_RULES:
             raise ValueError(f"DiffusionConfig.windows must be one of {WINDOW_RULES}, got {self.windows!r}")
-        if self.windows == "reference" and self.terminal_padding:
-            raise ValueError("DiffusionConfig: terminal_padding runs windows into the fall, which windows='reference' "
-                             "drops; use one or the other")
         if self.conv not in CONV_IMPLS:
             raise ValueError(f"DiffusionConfig.conv must be one of {CONV_IMPLS}, got {self.conv!r}")
         if self.horizon < 2:

@@ -33,7 +33,7 @@ from jax import lax
 from stitch_jax import checkpoint
 from stitch_jax.data.transitions import Transitions
 from stitch_jax.data.normalize import Normalizer
-from stitch_jax.data.windows import gather_windows, training_windows
+from stitch_jax.data.windows import gather_windows, training_window_starts
 from stitch_jax.diffusion.config import EXECUTION_FIELDS, DiffusionConfig
 from stitch_jax.diffusion.losses import loss
 from stitch_jax.diffusion.schedule import Schedule, cosine_schedule
@@ -187,10 +187,20 @@ def _save(run_dir, state: DiffusionTrainState, normalizer: Normalizer, config, o
             shutil.rmtree(old, ignore_errors=True)
 
 
+def _recorded_config(path, meta: dict) -> dict:
+    """The DiffusionConfig fields checkpoint `path` records. A recorded `terminal_padding` (absorbing terminal rows
+    in the training windows) is dropped when False, the windows this code trains on; True is a ValueError."""
+    recorded = dict(meta.get("diffusion", {}))
+    if recorded.pop("terminal_padding", False):
+        raise ValueError(f"checkpoint {path} was trained with terminal_padding=True (absorbing terminal rows in its "
+                         "windows), which DiffusionConfig no longer has; retrain it")
+    return recorded
+
+
 def _check_compatible(path, meta: dict, config: DiffusionConfig, obs_dim: int, act_dim: int) -> None:
     given = config.to_dict()
     # a field the checkpoint does not record is newer than it: the checkpoint was trained with its default
-    stored = {**DiffusionConfig().to_dict(), **meta.get("diffusion", {})}
+    stored = {**DiffusionConfig().to_dict(), **_recorded_config(path, meta)}
     diffs = [f"{k}: checkpoint {stored.get(k)!r} vs config {given[k]!r}" for k in given
              if k not in EXECUTION_FIELDS and stored.get(k) != given[k]]
     if diffs:
@@ -250,8 +260,7 @@ def train_diffusion(config: DiffusionConfig, transitions: Transitions, key, *, r
     check_divisible(config.batch_size, mesh, "DiffusionConfig.batch_size")
     obs_dim, act_dim = transitions.obs_dim, transitions.act_dim
     normalizer = Normalizer.for_transitions(transitions)
-    rows, starts = training_windows(transitions, config.horizon, config.window_stride, config.terminal_padding,
-                                    config.windows)
+    starts = training_window_starts(transitions, config.horizon, config.window_stride, config.windows)
     latest = latest_checkpoint(run_dir) if run_dir is not None else None
     if latest is not None:
         if not resume:
@@ -264,7 +273,7 @@ def train_diffusion(config: DiffusionConfig, transitions: Transitions, key, *, r
 
     state = replicate(state, mesh)
     step = int(state.step)
-    device_data = replicate((rows, jnp.asarray(starts), normalizer), mesh)
+    device_data = replicate((transitions, jnp.asarray(starts), normalizer), mesh)
     with Progress(progress, total=config.steps, initial=step, unit="step", desc="train diffusion",
                   formats={"loss": "{:.4f}"}, dynamic_ncols=True) as bar:
         while step < stop:
@@ -310,7 +319,7 @@ def load_trained_diffusion(run_dir) -> TrainedDiffusion:
             raise FileNotFoundError(f"no diffusion checkpoint under {_checkpoint_root(run_dir)} and no exported "
                                     f"model at {pathlib.Path(run_dir) / MODEL_DIR}")
     meta = checkpoint.restore(path)[1]
-    config = DiffusionConfig.from_dict(meta["diffusion"])
+    config = DiffusionConfig.from_dict(_recorded_config(path, meta))
     obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])
     like_state = jax.eval_shape(lambda: init_train_state(config, obs_dim, act_dim, jax.random.PRNGKey(0)))
     like_norm = Normalizer(mean=jnp.zeros(obs_dim + act_dim), std=jnp.ones(obs_dim + act_dim))

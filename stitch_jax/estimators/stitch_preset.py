@@ -23,7 +23,7 @@ The "original" preset, entry by entry (paths in the repository `STITCH-OPE/stitc
 - sampler: `clip_denoised=False`, no x̂₀ clip (`GaussianDiffusion(clip_denoised=False)` in `diffuser.py`);
   `matmul_precision="highest"`, float32 products throughout the chunk (PyTorch's default for its linear layers).
 - diffusion: `windows="reference"`, training windows that hold a terminal or timeout flag are dropped
-  (`opelab/examples/d4rl/diffusion_trainer.py` `extract_valid_trajectories_v2`); `terminal_padding=False`.
+  (`opelab/examples/d4rl/diffusion_trainer.py` `extract_valid_trajectories_v2`).
 
 Conflicts. A keyword given to `StitchOPE.fit` with another value than the preset's is a ValueError naming it
 (`reward=None` counts as not given). In a given GuidanceConfig / SamplerConfig / DiffusionConfig, a field that
@@ -100,7 +100,7 @@ ORIGINAL = StitchPreset(
               "returns": "reference", "reward": "reference"},
     guidance={"condition_first": False},
     sampler={"clip_denoised": False, "matmul_precision": "highest"},
-    diffusion={"windows": "reference", "terminal_padding": False},
+    diffusion={"windows": "reference"},
 )
 """The original STITCH-OPE code's numerics (see the module doc for the source of each entry)."""
 
