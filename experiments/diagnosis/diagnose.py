@@ -1,4 +1,4 @@
-"""Diagnosis of STITCH-OPE's guided rollouts on one suite (issue #12): where and why generated rollouts of a target
+"""Diagnosis of STITCH-OPE's guided rollouts on one suite: where and why generated rollouts of a target
 policy depart from its real ones.
 
     PYTHONPATH=. python experiments/diagnosis/diagnose.py --task pendulum --denoiser runs/<run>/stitch/denoiser
