@@ -47,26 +47,6 @@ def test_reference_mode_is_mean_action_minus_action_and_broadcasts():
     np.testing.assert_allclose(got, policy.mean_action(params, OBS[0, 0]) - act, rtol=1e-6)
 
 
-def test_pretanh_mode_is_the_pre_squash_gaussian_score_and_alive_outside_the_box():
-    """(μ − atanh a)/σ² inside the box; past ±1 it is the value at the clip, pointing back toward tanh μ, where the
-    autodiff score is exactly 0."""
-    policy = GaussianPolicy(3, 2, hidden=(8,))
-    params = policy.init(jax.random.PRNGKey(0))
-    obs = OBS[0, :2]
-    mean, log_std = policy.apply(params, obs)
-    inside = jnp.array([[0.3, -0.7], [0.0, 0.95]])
-    want = (mean - jnp.arctanh(inside)) / jnp.exp(2.0 * log_std)
-    np.testing.assert_allclose(score(policy, params, obs, inside, mode="pretanh"), want, rtol=1e-5, atol=1e-5)
-    outside = jnp.array([[1.5, -3.0], [-1.2, 2.0]])
-    got = score(policy, params, obs, outside, mode="pretanh")
-    assert np.all(np.sign(got) == -np.sign(outside))  # back toward the box, |tanh μ| < 1
-    np.testing.assert_allclose(got, score(policy, params, obs, jnp.clip(outside, -0.999, 0.999), mode="pretanh"))
-    assert np.all(score(policy, params, obs, outside, mode="autodiff") == 0.0)
-    plain = GaussianPolicy(3, 2, hidden=(8,), squash=None)
-    np.testing.assert_allclose(score(plain, params, obs, outside, mode="pretanh"),
-                               score(plain, params, obs, outside, mode="autodiff"), rtol=1e-5, atol=1e-5)
-
-
 def test_score_vmaps_over_a_stacked_ladder_under_jit():
     policy = GaussianPolicy(3, 2, hidden=(8,), squash=None)
     ladder = policy.init_stack(jax.random.PRNGKey(0), 3)

@@ -25,9 +25,6 @@ from stitch_jax.policies.base import StackedParams, register_static
 ACTION_CLIP = 1.0 - 1e-6
 """Squashed actions are clipped to ±ACTION_CLIP before atanh in `log_prob`."""
 
-PRE_SQUASH_CLIP = 1.0 - 1e-3
-"""`pre_squash_score` clips actions to ±PRE_SQUASH_CLIP before atanh (|u| ≤ 3.8)."""
-
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
     "relu": jax.nn.relu,
     "tanh": jnp.tanh,
@@ -146,18 +143,6 @@ class GaussianPolicy(StackedParams):
         act = check_last_dim(act, self.act_dim, "act")
         mean, log_std = self.apply(params, obs)
         return squashed_gaussian_log_prob(mean, log_std, act, self.squash)
-
-    def pre_squash_score(self, params: dict, obs, act) -> jax.Array:
-        """∇ᵤ log N(u; μ(s), σ(s)²) = (μ(s) − u) / σ(s)² at u = atanh(clip(a, ±PRE_SQUASH_CLIP)): `[..., A]`.
-
-        The pre-squash Gaussian's score at the action's pre-image, without the tanh Jacobian. Unlike the gradient
-        of `log_prob`, which is 0 past the ±(1 − 1e-6) clip, it points back toward tanh μ(s) from any action,
-        inside [-1, 1] or not. Without a squash it is the plain Gaussian's score at a.
-        """
-        act = check_last_dim(act, self.act_dim, "act")
-        mean, log_std = self.apply(params, obs)
-        u = jnp.arctanh(jnp.clip(act, -PRE_SQUASH_CLIP, PRE_SQUASH_CLIP)) if self.squash == "tanh" else act
-        return (mean - u) * jnp.exp(-2.0 * log_std)
 
     def sample(self, params: dict, obs, key: jax.Array) -> jax.Array:
         """One action per row of obs `[..., S]` -> `[..., A]` (in [-1, 1] when squashed)."""

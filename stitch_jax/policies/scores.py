@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-MODES = ("autodiff", "reference", "pretanh", "diffusion")
+MODES = ("autodiff", "reference", "diffusion")
 
 
 def _check(policy, obs, act) -> tuple[jax.Array, jax.Array]:
@@ -36,8 +36,6 @@ def score(policy, params, obs, act, mode: str | None = None) -> jax.Array:
       For a tanh-Gaussian the log-density clips a to ±(1−1e-6), so the score is 0 outside that range.
     - "reference": mean_action(s) − a, the official code's unit-variance Gaussian around the (squashed) policy
       mean (`log_prob_extended`); reproduces the reference's numbers.
-    - "pretanh": the pre-squash Gaussian's score (μ(s) − atanh(a)) / σ(s)² at the clipped action's pre-image
-      (`GaussianPolicy.pre_squash_score`): σ-scaled like "autodiff", alive outside [-1, 1] like "reference".
     - "diffusion": the policy's own `score(params, obs, act)`, for DiffusionPolicy (−ε_φ(a, k=0, s)/σ₀).
 
     `mode=None` picks "diffusion" for policies with a `score` method and "autodiff" otherwise.
@@ -56,11 +54,6 @@ def score(policy, params, obs, act, mode: str | None = None) -> jax.Array:
         return jax.grad(lambda a: jnp.sum(policy.log_prob(params, obs, a)))(act)
     if mode == "reference":
         return policy.mean_action(params, obs) - act
-    if mode == "pretanh":
-        if not callable(getattr(policy, "pre_squash_score", None)):
-            raise ValueError(f"score mode 'pretanh' needs a Gaussian policy's pre_squash_score; "
-                             f"{type(policy).__name__} has none")
-        return policy.pre_squash_score(params, obs, act)
     if not callable(getattr(policy, "score", None)):
         raise ValueError(
             f"score mode 'diffusion' needs a policy with a score(params, obs, act) method (DiffusionPolicy); "
