@@ -1,4 +1,4 @@
-"""bfloat16 matmuls in the denoiser while sampling (`SamplerConfig.matmul_dtype`, issue #13)."""
+"""bfloat16 matmuls in the denoiser while sampling (`SamplerConfig.matmul_dtype`)."""
 
 import jax
 import jax.numpy as jnp

@@ -194,7 +194,7 @@ def test_gap_ratio():
 @pytest.mark.parametrize("task", COMMITTED)
 def test_committed_suite_meets_the_ladder_rules(task):
     """Every committed suite loads; its ladder spreads (largest gap <= 2.5 x median gap) and its behavior's value
-    lies within 10 % of the range from the one-third level, as issue 8 asks."""
+    lies within 10 % of the range from the one-third level."""
     suite = load_suite(task, ROOT)
     assert suite.n_targets == 10 and np.all(np.diff(suite.oracle_values) > 0)
     assert gap_ratio(suite.oracle_values) <= 2.5, suite.oracle_values
