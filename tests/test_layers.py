@@ -18,7 +18,7 @@ LAYERS = (
     ("policies",),
     ("envs",),
     ("training",),
-    ("reward", "termination"),
+    ("reward",),
     ("estimators",),
     ("suites",),
     ("figures", "toy_figures"),

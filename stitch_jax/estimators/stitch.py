@@ -39,7 +39,6 @@ from stitch_jax.estimators.stitch_preset import get_preset
 from stitch_jax.estimators.synthetic import as_reward, load_or_train_diffusion
 from stitch_jax.keys import as_prng_key
 from stitch_jax.policies.scores import MODES, score
-from stitch_jax.termination import survival_weights
 
 RETURNS = ("full", "reference")
 
@@ -72,9 +71,7 @@ class StitchOPE(BatchedEstimator):
     initial states used when there is no task (e.g. dataset episode starts). is_terminal overrides the task's.
     termination: "task" (the task's `is_terminal`, default) or "reference" (the original code's predicate for the
     task, `reference_is_terminal`; needs a task and no `is_terminal`).
-    returns: "full" (count the transition into termination) or "reference". termination_model: anything with
-    `predict(obs, act) -> P(terminal | s, a)` (`stitch_jax.termination.TerminationModel`) or None: when given, row
-    t's reward is weighted by its survival probability Π_{k<t} (1 − p(s_k, a_k)) on top of the predicate.
+    returns: "full" (count the transition into termination) or "reference".
     sampler: SamplerConfig (default
     DDPM over all D steps; `SamplerConfig(method="ddim", steps=K, eta=0.0)` for K denoiser calls per chunk, the
     guidance rescaled to the step size as `stitch_jax.diffusion.guidance` says; `clip_denoised=True` clips x̂₀ to
@@ -97,7 +94,7 @@ class StitchOPE(BatchedEstimator):
                  T_gen: int | None = None, n_samples: int = 50, gamma: float | None = None,
                  score_mode: str = "autodiff", behavior_score_mode: str | None = None, task=None,
                  init_states=None, is_terminal: Callable | None = None, returns: str = "full",
-                 sampler: SamplerConfig | None = None, x0_bounds=None, termination_model=None, unroll: int = 1,
+                 sampler: SamplerConfig | None = None, x0_bounds=None, unroll: int = 1,
                  termination: str = "task"):
         S, A = diffusion.obs_dim, diffusion.act_dim
         self.guidance = GuidanceConfig.d4rl() if guidance is None else guidance
@@ -156,15 +153,7 @@ class StitchOPE(BatchedEstimator):
         self.behavior = behavior
         self.T_gen, self.n_samples, self.gamma = int(T_gen), int(n_samples), float(gamma)
         self.score_mode, self.behavior_score_mode = score_mode, behavior_score_mode
-        if termination_model is not None:
-            if not callable(getattr(termination_model, "predict", None)):
-                raise TypeError(f"termination_model needs a predict(obs, act) method, got "
-                                f"{type(termination_model).__name__}")
-            dims = (getattr(termination_model, "obs_dim", S), getattr(termination_model, "act_dim", A))
-            if dims != (S, A):
-                raise ValueError(f"termination_model has obs_dim/act_dim {dims}, the diffusion model {(S, A)}")
         self.task, self.returns, self.unroll = task, returns, int(unroll)
-        self.termination_model = termination_model
         self.init_states = None if init_states is None else jnp.asarray(init_states)
         self.termination = termination
         if termination == "reference":
@@ -176,8 +165,7 @@ class StitchOPE(BatchedEstimator):
     @classmethod
     def fit(cls, transitions, target_policy, key, *, diffusion, reward=None, behavior=None, task=None,
             guidance: GuidanceConfig | None = None, progress: bool = True, reward_kwargs: dict | None = None,
-            bc_kwargs: dict | None = None, preset=None, learned_termination: bool = False,
-            termination_kwargs: dict | None = None, **kwargs) -> "StitchOPE":
+            bc_kwargs: dict | None = None, preset=None, **kwargs) -> "StitchOPE":
         """Fit what is missing from `transitions` and build the estimator.
 
         diffusion: a TrainedDiffusion, a run directory (latest checkpoint, `load_trained_diffusion`) or a
@@ -187,8 +175,7 @@ class StitchOPE(BatchedEstimator):
         (behavior cloning with `fit_behavior_cloning`, only when negative guidance needs it). Without a task,
         initial states are the dataset's episode-start observations. preset: None, or a preset's name ("original")
         or StitchPreset, whose keywords and config fields are set (conflicting explicit ones are a ValueError;
-        `stitch_jax.estimators.stitch_preset`). `learned_termination=True` fits a `TerminationModel` on the logged
-        terminal flags (`termination_kwargs` go to its fit) and passes it as `termination_model`. With
+        `stitch_jax.estimators.stitch_preset`). With
         `sampler.clip_denoised` and no `x0_bounds`, the x̂₀ clip box is the dataset's per-column range
         (`Normalizer.column_bounds`: states over observations and next observations). Other keywords go to
         `StitchOPE(...)`.
@@ -223,15 +210,6 @@ class StitchOPE(BatchedEstimator):
             from stitch_jax.policies.bc import fit_behavior_cloning
 
             behavior = fit_behavior_cloning(transitions, k_bc, progress=progress, **(bc_kwargs or {}))
-        if learned_termination:
-            from stitch_jax.termination import TerminationModel
-
-            if "termination_model" in kwargs:
-                raise ValueError("give either learned_termination=True or a termination_model, not both")
-            kwargs["termination_model"] = TerminationModel.fit(transitions, jax.random.fold_in(k_reward, 1),
-                                                               progress=progress, **(termination_kwargs or {}))
-        elif termination_kwargs:
-            raise ValueError("termination_kwargs given without learned_termination=True")
         if task is None:
             kwargs.setdefault("init_states", transitions.observations[transitions.episode_starts()])
         sampler = kwargs.get("sampler")
@@ -242,7 +220,7 @@ class StitchOPE(BatchedEstimator):
     # ------------------------------------------------------------------ the per-(trial, policy) program
     def model_tree(self):
         return (self.diffusion, self.reward, None if self.behavior is None else self.behavior[1], self.init_states,
-                self.termination_model, self.x0_bounds)
+                self.x0_bounds)
 
     def dynamic_args(self):
         """Guidance numbers, the sampler's eta and γ, float32 on every call: new values reuse the compiled program."""
@@ -270,7 +248,7 @@ class StitchOPE(BatchedEstimator):
     def clip_box(self, models, sampler: SamplerConfig):
         """The x̂₀ clip box `stitch` gets: the fitted `x0_bounds [2, S+A]` (from `models`) when `sampler` clips,
         else None."""
-        return models[5] if sampler.clip_denoised else None
+        return models[4] if sampler.clip_denoised else None
 
     def _one(self, models, dynamic, params, key):
         """Per-sample returns [N], first non-finite step [] (T_gen if none) and rollouts of one policy and key."""
@@ -281,9 +259,6 @@ class StitchOPE(BatchedEstimator):
                           self.is_terminal, sampler=sampler, x0_bounds=self.clip_box(models, sampler),
                           unroll=self.unroll)
         rewards = reward.predict(rollouts.states, rollouts.actions)
-        termination_model = models[4]
-        if termination_model is not None:
-            rewards = rewards * survival_weights(termination_model.predict(rollouts.states, rollouts.actions))
         returns = discounted_returns(rewards, rollouts.alive, gamma, reference=self.returns == "reference")
         return returns, first_nonfinite_step(rollouts, rewards), rollouts
 
