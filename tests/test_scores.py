@@ -66,8 +66,6 @@ def test_diffusion_policy_dispatch():
     np.testing.assert_allclose(score(policy, params, OBS, act, mode="diffusion"), want)
     with pytest.raises(ValueError, match="tractable log-density"):
         score(policy, params, OBS, act, mode="autodiff")
-    with pytest.raises(ValueError, match="score mode .blend. needs a tractable log-density"):
-        score(policy, params, OBS, act, mode="blend")
 
 
 def test_bad_mode_and_shapes():
@@ -82,15 +80,3 @@ def test_bad_mode_and_shapes():
         score(policy, params, OBS, jnp.zeros((2, 3, 1)))
     with pytest.raises(ValueError, match="incompatible leading dims"):
         score(policy, params, OBS, jnp.zeros((4, 2)))
-
-
-def test_blend_mode_is_the_true_score_plus_the_reference_term_and_alive_beyond_the_clip():
-    policy = GaussianPolicy(3, 2, hidden=(8,))
-    params = policy.init(jax.random.PRNGKey(0))
-    inside = 0.9 * jnp.tanh(jax.random.normal(jax.random.PRNGKey(2), (2, 3, 2)))
-    want = score(policy, params, OBS, inside, mode="autodiff") + policy.mean_action(params, OBS) - inside
-    np.testing.assert_allclose(score(policy, params, OBS, inside, mode="blend"), want, rtol=1e-6, atol=1e-6)
-    beyond = jnp.ones((2, 3, 2))  # the tanh-Gaussian's log-density is flat at |a| = 1: its true score is 0 there
-    np.testing.assert_array_equal(score(policy, params, OBS, beyond, mode="autodiff"), 0.0)
-    np.testing.assert_allclose(score(policy, params, OBS, beyond, mode="blend"),
-                               policy.mean_action(params, OBS) - 1.0, rtol=1e-6, atol=1e-6)

@@ -66,7 +66,7 @@ class StitchOPE(BatchedEstimator):
     behavior: `(policy, params)`, needed when `guidance.use_neg_grad`. guidance: GuidanceConfig (default the
     reference D4RL settings). T_gen (default: the task's horizon), n_samples rollouts per policy and trial, gamma
     (default: the task's, else 0.99). score_mode: "autodiff" (true log-density gradient), "reference" (mean
-    action − a), "blend" (their sum) or "diffusion" (`stitch_jax.policies.scores`), for the target; behavior_score_mode defaults to the same. task: a TaskSpec
+    action − a) or "diffusion", for the target; behavior_score_mode defaults to the same. task: a TaskSpec
     (initial states from `task.reset`, termination from `task.is_terminal`). init_states `[M, S]`: the pool of
     initial states used when there is no task (e.g. dataset episode starts). is_terminal overrides the task's.
     termination: "task" (the task's `is_terminal`, default) or "reference" (the original code's predicate for the

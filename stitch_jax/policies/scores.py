@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-MODES = ("autodiff", "reference", "blend", "diffusion")
+MODES = ("autodiff", "reference", "diffusion")
 
 
 def _check(policy, obs, act) -> tuple[jax.Array, jax.Array]:
@@ -36,9 +36,6 @@ def score(policy, params, obs, act, mode: str | None = None) -> jax.Array:
       For a tanh-Gaussian the log-density clips a to ±(1−1e-6), so the score is 0 outside that range.
     - "reference": mean_action(s) − a, the official code's unit-variance Gaussian around the (squashed) policy
       mean (`log_prob_extended`); reproduces the reference's numbers.
-    - "blend": "autodiff" + "reference", the score of the product density π(a|s) · N(a; mean_action(s), I). Inside
-      the tanh clip the true score dominates (its entries are 10¹–10² on the MJX ladders, the reference term at
-      most 2); beyond it, where the true score is 0, the reference term still pulls toward the squashed mean.
     - "diffusion": the policy's own `score(params, obs, act)`, for DiffusionPolicy (−ε_φ(a, k=0, s)/σ₀).
 
     `mode=None` picks "diffusion" for policies with a `score` method and "autodiff" otherwise.
@@ -49,13 +46,12 @@ def score(policy, params, obs, act, mode: str | None = None) -> jax.Array:
     if mode not in MODES:
         raise ValueError(f"unknown score mode {mode!r}; expected one of {MODES}")
     obs, act = _check(policy, obs, act)
-    if mode in ("autodiff", "blend"):
+    if mode == "autodiff":
         if not getattr(policy, "has_density", True):
             raise ValueError(
-                f"score mode {mode!r} needs a tractable log-density, which {type(policy).__name__} does not "
+                f"score mode 'autodiff' needs a tractable log-density, which {type(policy).__name__} does not "
                 "have; use mode='diffusion' or 'reference'")
-        true_score = jax.grad(lambda a: jnp.sum(policy.log_prob(params, obs, a)))(act)
-        return true_score if mode == "autodiff" else true_score + policy.mean_action(params, obs) - act
+        return jax.grad(lambda a: jnp.sum(policy.log_prob(params, obs, a)))(act)
     if mode == "reference":
         return policy.mean_action(params, obs) - act
     if not callable(getattr(policy, "score", None)):
