@@ -1,10 +1,8 @@
 """experiments/diagnosis/diagnose.py: its traced sampler reproduces `stitch`, and its per-step records have known values
 (on the analytic Gaussian denoiser of test_sampler)."""
 
-import importlib.util
 import math
 import types
-import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -14,11 +12,9 @@ from test_sampler import NORM, S, exact_moments, make_diffusion
 from stitch_jax.diffusion.guidance import GuidanceConfig
 from stitch_jax.diffusion.stitching import stitch
 from conftest import unit_gaussian_score
+from experiment_scripts import load_script
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("diagnose", ROOT / "experiments" / "diagnosis" / "diagnose.py")
-diagnose = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(diagnose)
+diagnose = load_script("diagnosis/diagnose.py")
 
 T, D, T_GEN, N = 4, 8, 11, 128
 THRESHOLD = 3.2  # raw state[0] ~ N(2, 1.33²) for unconditioned rows: some rollouts end, most chunks run on

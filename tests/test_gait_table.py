@@ -1,19 +1,14 @@
 """experiments/diagnosis/gait_table.py: alive-weighted velocity and reward per step, on a hand-made diagnosis."""
 
-import importlib.util
 import json
-import pathlib
 
 import numpy as np
 import pytest
+from experiment_scripts import load_script
 
 
 def load_gait_table():
-    spec = importlib.util.spec_from_file_location(
-        "gait_table", pathlib.Path(__file__).parents[1] / "experiments" / "diagnosis" / "gait_table.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("diagnosis/gait_table.py")
 
 
 def write_diagnosis(root, task="hopper"):

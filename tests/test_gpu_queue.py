@@ -3,7 +3,6 @@ and fail for the typos it is there to catch; the driver's choice of entries, its
 limits, on fake entries; the shared shell library's time limits and packing; and what landed.py counts as
 landed. The module is one xdist group: its dry runs start many processes, on one worker."""
 
-import importlib.util
 import json
 import os
 import pathlib
@@ -13,6 +12,7 @@ import sys
 import tarfile
 
 import pytest
+from experiment_scripts import load_script
 
 pytestmark = pytest.mark.xdist_group("test_gpu_queue")
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -135,9 +135,7 @@ def test_pack_keeps_repository_paths_and_the_size_limit(tmp_path):
 
 
 def landed_module(tmp_path, monkeypatch):
-    spec = importlib.util.spec_from_file_location("landed", GPU / "landed.py")
-    landed = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(landed)
+    landed = load_script("gpu/landed.py")
     monkeypatch.setattr(landed, "RESULTS_ROOT", tmp_path)
     return landed
 

@@ -581,13 +581,9 @@ def test_a_given_dataset_is_used_as_it_is_and_one_of_another_size_refused(tmp_pa
 
 def _load_switch_sweep():
     """experiments/sweeps/switch_sweep.py as a module."""
-    import importlib.util
+    from experiment_scripts import load_script
 
-    spec = importlib.util.spec_from_file_location("switch_sweep", pathlib.Path(__file__).parents[1] / "experiments"
-                                                  / "sweeps" / "switch_sweep.py")
-    sweep = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(sweep)
-    return sweep
+    return load_script("sweeps/switch_sweep.py")
 
 
 def test_switch_sweep_runs_each_setting_on_one_dataset(tmp_path, monkeypatch):

@@ -1,19 +1,14 @@
 """experiments/sweeps/seed_table.py: mean ± SE over denoiser seeds and paired differences, on hand-made results."""
 
-import importlib.util
 import json
 import math
-import pathlib
 
 import pytest
+from experiment_scripts import load_script
 
 
 def load_seed_table():
-    spec = importlib.util.spec_from_file_location(
-        "seed_table", pathlib.Path(__file__).parents[1] / "experiments" / "sweeps" / "seed_table.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("sweeps/seed_table.py")
 
 
 def write_run(root, name, rows):
