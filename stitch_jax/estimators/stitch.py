@@ -175,10 +175,9 @@ class StitchOPE(BatchedEstimator):
         (behavior cloning with `fit_behavior_cloning`, only when negative guidance needs it). Without a task,
         initial states are the dataset's episode-start observations. preset: None, or a preset's name ("original")
         or StitchPreset, whose keywords and config fields are set (conflicting explicit ones are a ValueError;
-        `stitch_jax.estimators.stitch_preset`). With
-        `sampler.clip_denoised` and no `x0_bounds`, the x̂₀ clip box is the dataset's per-column range
-        (`Normalizer.column_bounds`: states over observations and next observations). Other keywords go to
-        `StitchOPE(...)`.
+        `stitch_jax.estimators.stitch_preset`). With `sampler.clip_denoised` and no `x0_bounds`, the x̂₀ clip box is
+        the dataset's per-column range (`Normalizer.column_bounds`: states over observations and next
+        observations). Other keywords go to `StitchOPE(...)`.
         """
         guidance = GuidanceConfig.d4rl() if guidance is None else guidance
         if preset is not None:
