@@ -228,3 +228,26 @@ def test_fit_stores_the_dataset_box_on_the_estimator(unet_estimator):
         build(sampler=SamplerConfig(clip_denoised=True), x0_bounds=[[0, 0, 0, 1.0], [1, 1, 1, 0.0]])
     with pytest.raises(ValueError, match="clip_denoised is off"):
         build(x0_bounds=fitted.x0_bounds)
+
+
+def test_fit_trains_the_dynamics_model_of_dynamics_guidance(unet_estimator):
+    """With `guidance.dynamics_scale > 0` fit trains a DeltaEnsemble with `dynamics_kwargs` (on a key of its own:
+    the denoiser, reward and behavior keys are those of a fit without it) and the estimator runs; the keywords
+    without the guidance are an error."""
+    from stitch_jax.estimators.model_based import DeltaEnsemble
+
+    est, _, _ = unet_estimator
+    rng = np.random.default_rng(1)
+    obs = rng.normal(size=(64, 3)).astype(np.float32)
+    data = Transitions(obs, rng.uniform(-1, 1, (64, 1)), np.zeros(64), obs + 0.1, np.zeros(64, bool),
+                       np.zeros(64, bool))
+    guidance = GuidanceConfig.d4rl(dynamics_scale=0.5)
+    common = dict(diffusion=est.diffusion, reward=lambda o, a: o[..., 0], behavior=est.behavior, T_gen=5,
+                  progress=False, init_states=obs[:4])
+    fitted = StitchOPE.fit(data, est.target_policy, jax.random.PRNGKey(0), guidance=guidance,
+                           dynamics_kwargs=dict(n_members=2, hidden=(8,), steps=4, blocks=1), **common)
+    assert isinstance(fitted.dynamics, DeltaEnsemble) and fitted.dynamics.n_members == 2
+    values = fitted.estimate(fitted.target_policy.init_stack(jax.random.PRNGKey(1), 2), jax.random.PRNGKey(2))
+    assert values.shape == (1, 2) and np.isfinite(values).all()
+    with pytest.raises(ValueError, match="dynamics_kwargs given without dynamics guidance"):
+        StitchOPE.fit(data, est.target_policy, jax.random.PRNGKey(0), dynamics_kwargs=dict(steps=4), **common)

@@ -139,7 +139,7 @@ def termination_site(alive, onset, T: int):
 
 
 def trace_stitch(diffusion, init_states, key, T_gen: int, target_score, behavior_score, guidance, is_terminal=None,
-                 *, sampler=None, x0_bounds=None, unroll: int = 1):
+                 *, sampler=None, x0_bounds=None, unroll: int = 1, dynamics=None):
     """`stitch` recording `step_statistics`: its rollouts for the same key, plus a record of where they end.
 
     Returns (Rollouts, stats {name: [C, D]} summed over the samples alive at each chunk's start, weights [C] (how
@@ -148,7 +148,8 @@ def trace_stitch(diffusion, init_states, key, T_gen: int, target_score, behavior
     T = diffusion.config.horizon
     rollouts, (stats, unhealthy) = stitch(diffusion, init_states, key, T_gen, target_score, behavior_score, guidance,
                                           is_terminal, sampler=sampler, x0_bounds=x0_bounds, unroll=unroll,
-                                          record=step_statistics(diffusion, target_score, is_terminal))
+                                          record=step_statistics(diffusion, target_score, is_terminal),
+                                          dynamics=dynamics)
     weight = chunk_start_alive(rollouts.alive, T, unhealthy.shape[0]).astype(jnp.float32)
     summed = {k: jnp.einsum("cdn,cn->cd", v, weight) for k, v in stats.items()}
     position, onset = termination_site(rollouts.alive, unhealthy_onset(unhealthy), T)
@@ -172,7 +173,8 @@ def traced_program(estimator):
                                                                  behavior_score, guidance, est.is_terminal,
                                                                  sampler=sampler,
                                                                  x0_bounds=est.clip_box(models, sampler),
-                                                                 unroll=est.unroll)
+                                                                 unroll=est.unroll,
+                                                                 dynamics=est.dynamics_model(models[5], guidance))
         rewards = reward.predict(rollouts.states, rollouts.actions)
         returns = discounted_returns(rewards, rollouts.alive, gamma, reference=est.returns == "reference")
         return dict(rollouts=rollouts, rewards=rewards, returns=returns, stats=stats, weights=weights,

@@ -35,7 +35,9 @@ s_0. The reference (`condition_first=False`) evaluates the first repetition at t
 whose row-0 state is not s_0.
 
 Off by default: `reconstruction_scale = c > 0`, reconstruction guidance: the guide also moves the states through
-the denoiser's Jacobian (`stitch_jax.diffusion.reconstruction`; DDPM sampler).
+the denoiser's Jacobian (`stitch_jax.diffusion.reconstruction`; DDPM sampler); `dynamics_scale = λ > 0`, dynamics
+guidance: the states move toward a learned dynamics model's prediction from the row before
+(`stitch_jax.diffusion.dynamics_guidance`; the sampler needs the model).
 """
 
 import math
@@ -52,8 +54,9 @@ Score = Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray]
 class GuidanceConfig:
     """Guidance hyperparameters. Numbers are traced (sweeps don't recompile); switches are static.
 
-    `k_guide = 0` disables guidance (plain conditional sampling; the scores are never evaluated).
-    `reconstruction_scale` (static, >= 0; 0 = off): see the module doc.
+    `k_guide = 0` disables policy guidance (plain conditional sampling; the scores are never evaluated).
+    `reconstruction_scale` (static, >= 0; 0 = off): see the module doc. `dynamics_scale` (static, in [0, 1]; 0 =
+    off): dynamics guidance, applied with or without policy guidance (see the module doc).
     """
 
     action_scale: float = 0.5
@@ -66,6 +69,7 @@ class GuidanceConfig:
     adaptive: bool = struct.field(pytree_node=False, default=False)
     condition_first: bool = struct.field(pytree_node=False, default=True)
     reconstruction_scale: float = struct.field(pytree_node=False, default=0.0)
+    dynamics_scale: float = struct.field(pytree_node=False, default=0.0)
 
     def __post_init__(self):
         for name in ("use_neg_grad", "normalize_grad", "clamp", "adaptive", "condition_first"):
@@ -82,6 +86,9 @@ class GuidanceConfig:
         r = self.reconstruction_scale
         if isinstance(r, bool) or not isinstance(r, (int, float)) or not math.isfinite(r) or r < 0:
             raise ValueError(f"GuidanceConfig.reconstruction_scale must be a finite number >= 0, got {r!r}")
+        lam = self.dynamics_scale
+        if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not 0.0 <= lam <= 1.0:
+            raise ValueError(f"GuidanceConfig.dynamics_scale must be a number in [0, 1] (0: off), got {lam!r}")
 
     @property
     def enabled(self) -> bool:

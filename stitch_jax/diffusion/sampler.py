@@ -6,6 +6,8 @@ DDPM (the default, `SamplerConfig()`: every one of the D training steps):
     for t = D-1 .. 0 (one lax.scan step each, schedule arrays indexed by t):
         μ, σ = posterior mean / std of x_{t-1} given x_t      (denoise_mean; x̂₀ not clipped)
         m = guide_actions(U(μ))                              (raw units; s_0 re-imposed)
+        (dynamics guidance, GuidanceConfig.dynamics_scale > 0: m's states follow the dynamics model, see
+         dynamics_guidance.py)
         (reconstruction guidance, GuidanceConfig.reconstruction_scale > 0: N(m) += its push, see reconstruction.py)
         x = N(m) + σ·z,  z ~ N(0, I), no noise at t = 0;  x[:, 0, :S] = c
     return U(x) with row 0's state set to the raw conditioning state exactly
@@ -42,6 +44,7 @@ import numpy as np
 from flax import struct
 
 from stitch_jax.diffusion.ddim import DDIMSteps, ddim_steps, ddim_timesteps, ddim_update
+from stitch_jax.diffusion.dynamics_guidance import Dynamics, follow_dynamics
 from stitch_jax.diffusion.guidance import GuidanceConfig, Score, guide_actions, span_weights
 from stitch_jax.diffusion.losses import denoise_mean
 from stitch_jax.diffusion.reconstruction import reconstruction_step
@@ -183,8 +186,8 @@ class ChunkContext:
     """What every denoising step of one chunk shares (`sample_chunk_from_noise` checks and builds it).
 
     diffusion: the TrainedDiffusion; model: its denoiser module at the sampler's matmul dtype; cond_states `[n, S]`
-    raw and cond `[n, S]` normalised; the scores and `guidance` as in `sample_chunk`; x0_clip `[2, S+A]`: the
-    normalised bounds of x̂₀, None: no clip.
+    raw and cond `[n, S]` normalised; the scores, `guidance` and `dynamics` as in `sample_chunk`; x0_clip
+    `[2, S+A]`: the normalised bounds of x̂₀, None: no clip.
     """
 
     diffusion: Any
@@ -195,18 +198,25 @@ class ChunkContext:
     behavior_score: Score | None
     guidance: GuidanceConfig
     x0_clip: jax.Array | None
+    dynamics: Dynamics | None = None
 
     def condition(self, x):
         """`x [n, T, S+A]` (normalised) with row 0's state set to the conditioning state."""
         return x.at[:, 0, :self.diffusion.obs_dim].set(self.cond)
 
     def guide(self, mu, t, weight):
-        """The guided mean (normalised; `guidance.guide_actions` in raw units), `mu` itself without guidance."""
-        if not self.guidance.enabled:
+        """The guided mean (normalised; `guidance.guide_actions`, then `follow_dynamics` with a dynamics scale, in
+        raw units), `mu` itself without either."""
+        g, d = self.guidance, self.diffusion
+        if not g.enabled and g.dynamics_scale == 0:
             return mu
-        d = self.diffusion
-        m = guide_actions(self.guidance, d.normalizer.unnormalize(mu), self.cond_states, d.obs_dim,
-                          self.target_score, self.behavior_score, t, d.config.n_diffusion_steps, weight=weight)
+        m = d.normalizer.unnormalize(mu)
+        if g.enabled:
+            m = guide_actions(g, m, self.cond_states, d.obs_dim, self.target_score, self.behavior_score, t,
+                              d.config.n_diffusion_steps, weight=weight)
+        if g.dynamics_scale > 0:
+            m = follow_dynamics(m.at[:, 0, :d.obs_dim].set(self.cond_states), self.dynamics, d.obs_dim,
+                                g.dynamics_scale)
         return d.normalizer.normalize(m)
 
 
@@ -242,15 +252,17 @@ def ddim_step(ctx: ChunkContext, x, step: DDIMSteps, weight, noise) -> SamplerSt
 
 def sample_chunk(diffusion, cond_states, key, target_score: Score | None, behavior_score: Score | None,
                  guidance: GuidanceConfig, *, sampler: SamplerConfig | None = None, x0_bounds=None,
-                 unroll: int = 1, record: Callable[[SamplerStep], Any] | None = None):
+                 unroll: int = 1, record: Callable[[SamplerStep], Any] | None = None,
+                 dynamics: Dynamics | None = None):
     """Sample n windows `[n, T, S+A]` in raw units, row 0's state fixed to `cond_states [n, S]` (raw).
 
     `diffusion` is a TrainedDiffusion (config.horizon T, config.n_diffusion_steps D, config.predict_epsilon,
     obs_dim S, act_dim A, params, schedule, normalizer over S+A, model). Scores take raw `(obs [..., S],
     act [..., A])` and return `[..., A]`; they are not called when `guidance.k_guide == 0`. `sampler` (default
     DDPM) picks the reverse process (`ddpm_step` or `ddim_step`, scanned); `x0_bounds [2, S+A]` (raw units) is the
-    x̂₀ clip box, needed with `sampler.clip_denoised` and only then (`check_x0_bounds`); `unroll` is passed to the
-    scan over its K steps. All the chunk's noise is one draw `[K+1, n, T, S+A]` from `key` (`sample_chunk_from_noise`).
+    x̂₀ clip box, needed with `sampler.clip_denoised` and only then (`check_x0_bounds`); `dynamics(obs [..., S],
+    act [..., A]) -> next obs [..., S]` (raw) is the model of dynamics guidance, needed with
+    `guidance.dynamics_scale > 0` and only then; `unroll` is passed to the scan over its K steps. All the chunk's noise is one draw `[K+1, n, T, S+A]` from `key` (`sample_chunk_from_noise`).
     Jittable and vmappable; the same key gives the same windows.
 
     `record(step: SamplerStep) -> pytree`, evaluated inside the scan at every step: returns `(windows, records)`
@@ -264,12 +276,14 @@ def sample_chunk(diffusion, cond_states, key, target_score: Score | None, behavi
     # all the chunk's noise in one draw, so the scan body launches no random-number kernels
     noise = jax.random.normal(key, shape, jnp.float32)
     return sample_chunk_from_noise(diffusion, cond_states, noise, target_score, behavior_score, guidance,
-                                   sampler=sampler, x0_bounds=x0_bounds, unroll=unroll, record=record)
+                                   sampler=sampler, x0_bounds=x0_bounds, unroll=unroll, record=record,
+                                   dynamics=dynamics)
 
 
 def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score | None, behavior_score: Score | None,
                             guidance: GuidanceConfig, *, sampler: SamplerConfig | None = None, x0_bounds=None,
-                            unroll: int = 1, record: Callable[[SamplerStep], Any] | None = None):
+                            unroll: int = 1, record: Callable[[SamplerStep], Any] | None = None,
+                            dynamics: Dynamics | None = None):
     """`sample_chunk` with its noise given: `noise [K+1, n, T, S+A]`, row 0 the initial x, row k the k-th step's."""
     sampler = SamplerConfig() if sampler is None else sampler
     if record is not None and not callable(record):
@@ -280,6 +294,12 @@ def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score |
     cond_states = _check_cond_states(cond_states, S)
     if guidance.enabled and target_score is None:
         raise ValueError("guided sampling (k_guide > 0) needs a target_score")
+    if guidance.dynamics_scale > 0 and not callable(dynamics):
+        raise ValueError(f"dynamics guidance (GuidanceConfig.dynamics_scale = {guidance.dynamics_scale}) needs "
+                         f"dynamics(obs, act) -> next obs, got {dynamics!r}")
+    if guidance.dynamics_scale == 0 and dynamics is not None:
+        raise ValueError("a dynamics model was given but GuidanceConfig.dynamics_scale is 0: it would be ignored; set "
+                         "dynamics_scale > 0 or pass no dynamics")
     reconstruct = guidance.enabled and guidance.reconstruction_scale > 0
     if reconstruct and sampler.clip_denoised:
         raise ValueError("x̂₀ clipping (SamplerConfig.clip_denoised) is not implemented with reconstruction guidance "
@@ -298,7 +318,8 @@ def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score |
     model = diffusion.model
     if sampler.matmul_dtype != "float32":
         model = model.clone(compute_dtype=sampler.matmul_dtype)
-    ctx = ChunkContext(diffusion, model, cond_states, cond, target_score, behavior_score, guidance, x0_clip)
+    ctx = ChunkContext(diffusion, model, cond_states, cond, target_score, behavior_score, guidance, x0_clip,
+                       dynamics)
 
     if sampler.method == "ddpm":
         step_fn, steps = ddpm_step, (jnp.arange(D - 1, -1, -1, dtype=jnp.int32), noise[1:])

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from stitch_jax.checks import positive_int
+from stitch_jax.diffusion.dynamics_guidance import Dynamics
 from stitch_jax.diffusion.guidance import GuidanceConfig, Score
 from stitch_jax.diffusion.sampler import SamplerConfig, SamplerStep, sample_chunk
 
@@ -43,12 +44,13 @@ def num_chunks(T_gen: int, horizon: int) -> int:
 
 def stitch(diffusion, init_states, key, T_gen: int, target_score: Score | None, behavior_score: Score | None,
            guidance: GuidanceConfig, is_terminal: Callable | None = None, *, sampler: SamplerConfig | None = None,
-           x0_bounds=None, unroll: int = 1, record: Callable[[SamplerStep], Any] | None = None):
+           x0_bounds=None, unroll: int = 1, record: Callable[[SamplerStep], Any] | None = None,
+           dynamics: Dynamics | None = None):
     """Stitch `N = init_states.shape[0]` rollouts of T_gen rows from raw initial states `[N, S]` -> Rollouts.
 
     `is_terminal(obs [..., S]) -> bool [...]` on raw states, or None (never terminates). Scores, `guidance`,
-    `sampler` (default DDPM) and `x0_bounds` (the x̂₀ clip box `[2, S+A]`, raw units, with `sampler.clip_denoised`
-    only) as in `sample_chunk`; `unroll` is passed to the denoising scan. Jittable and
+    `sampler` (default DDPM), `x0_bounds` (the x̂₀ clip box `[2, S+A]`, raw units, with `sampler.clip_denoised`
+    only) and `dynamics` (with `guidance.dynamics_scale > 0` only) as in `sample_chunk`; `unroll` is passed to the denoising scan. Jittable and
     vmappable (T_gen static).
 
     `record` as in `sample_chunk`: returns `(rollouts, records)` with every chunk's records stacked `[C, K, ...]`
@@ -69,7 +71,7 @@ def stitch(diffusion, init_states, key, T_gen: int, target_score: Score | None, 
     def chunk(carry, chunk_key):
         cond, alive = carry
         window = sample_chunk(diffusion, cond, chunk_key, target_score, behavior_score, guidance, sampler=sampler,
-                              x0_bounds=x0_bounds, unroll=unroll, record=record)
+                              x0_bounds=x0_bounds, unroll=unroll, record=record, dynamics=dynamics)
         window, records = (window, None) if record is None else window
         rows = window[:, :T - 1]
         if is_terminal is None:

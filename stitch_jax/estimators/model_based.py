@@ -77,6 +77,12 @@ class DeltaEnsemble:
         mean, log_std = jax.vmap(lambda p: _GaussianMLP(self.hidden, obs.shape[-1]).apply(p, x))(self.params)
         return mean * self.delta_std + self.delta_mean, jnp.exp(log_std) * self.delta_std
 
+    def mean_next(self, obs, act):
+        """s + the members' mean Δ, clipped to the observation range: obs `[..., S]`, act `[..., A]` -> `[..., S]`
+        (deterministic; the model of `StitchOPE`'s dynamics guidance)."""
+        mean, _ = self.members(obs, act)
+        return jnp.clip(obs + mean.mean(0), self.obs_low, self.obs_high)
+
     def sample_next(self, obs, act, key):
         """s' for rows obs `[N, S]`, act `[N, A]`: one random member per row, Δ drawn from it, clipped to range."""
         k_member, k_noise = jax.random.split(key)

@@ -18,6 +18,10 @@ action, "diffusion" a DiffusionPolicy); the reward is learned from the dataset u
 termination uses the task's predicate on generated raw states (none without a task or `is_terminal`), or with
 `termination="reference"` the original code's (`stitch_jax.envs.registry.reference_is_terminal`).
 
+Dynamics guidance (`GuidanceConfig.dynamics_scale = λ > 0`, off by default): the generated states of every
+denoising step move toward a learned dynamics model's prediction (`stitch_jax.diffusion.dynamics_guidance`);
+`fit` trains the model, a `DeltaEnsemble` (`stitch_jax.estimators.model_based`), whose members' mean step is used.
+
 `StitchOPE.fit(..., preset="original")` sets every switch that reproduces the original code's numerics
 (`stitch_jax.estimators.stitch_preset`).
 """
@@ -77,8 +81,10 @@ class StitchOPE(BatchedEstimator):
     guidance rescaled to the step size as `stitch_jax.diffusion.guidance` says; `clip_denoised=True` clips x̂₀ to
     `x0_bounds`). x0_bounds: the x̂₀ clip box `[2, S+A]` (raw units, lower and upper per column), needed with
     `sampler.clip_denoised` and only then (`check_x0_bounds`); `fit` sets it to the dataset's per-column range;
-    kept as `self.x0_bounds` (fitted state, float32, None without the clip). unroll: unroll of the denoising scan
-    (performance only).
+    kept as `self.x0_bounds` (fitted state, float32, None without the clip). dynamics: a `DeltaEnsemble` (its
+    `mean_next` is the model of dynamics guidance), needed with `guidance.dynamics_scale > 0` and only then (a
+    constructor argument: the ensemble is not rebuilt when the guidance changes). unroll: unroll of the denoising
+    scan (performance only).
 
     Settings are fixed at construction, except `guidance`, `sampler` and `gamma`, which are passed to the compiled
     program on every call: a new `gamma`, new guidance numbers or a new `sampler.eta` reuse it, new guidance
@@ -95,7 +101,7 @@ class StitchOPE(BatchedEstimator):
                  score_mode: str = "autodiff", behavior_score_mode: str | None = None, task=None,
                  init_states=None, is_terminal: Callable | None = None, returns: str = "full",
                  sampler: SamplerConfig | None = None, x0_bounds=None, unroll: int = 1,
-                 termination: str = "task"):
+                 termination: str = "task", dynamics=None):
         S, A = diffusion.obs_dim, diffusion.act_dim
         self.guidance = GuidanceConfig.d4rl() if guidance is None else guidance
         if not isinstance(self.guidance, GuidanceConfig):
@@ -105,6 +111,12 @@ class StitchOPE(BatchedEstimator):
             raise TypeError(f"sampler must be a SamplerConfig, got {type(self.sampler).__name__}")
         self.sampler.n_steps(diffusion.config.n_diffusion_steps)
         self.x0_bounds = check_x0_bounds(x0_bounds, self.sampler, S + A)
+        if self.guidance.dynamics_scale > 0 and dynamics is None:
+            raise ValueError(f"dynamics guidance (guidance.dynamics_scale = {self.guidance.dynamics_scale}) needs "
+                             f"dynamics=<DeltaEnsemble> (StitchOPE.fit trains one)")
+        if dynamics is not None and not callable(getattr(dynamics, "mean_next", None)):
+            raise TypeError(f"dynamics must be a DeltaEnsemble (with mean_next), got {type(dynamics).__name__}")
+        self.dynamics = dynamics
         for who, policy in (("target_policy", target_policy), ("behavior policy", behavior and behavior[0])):
             if policy is not None and (policy.obs_dim, policy.act_dim) != (S, A):
                 raise ValueError(f"{who} has obs_dim/act_dim {(policy.obs_dim, policy.act_dim)}, the diffusion "
@@ -165,7 +177,8 @@ class StitchOPE(BatchedEstimator):
     @classmethod
     def fit(cls, transitions, target_policy, key, *, diffusion, reward=None, behavior=None, task=None,
             guidance: GuidanceConfig | None = None, progress: bool = True, reward_kwargs: dict | None = None,
-            bc_kwargs: dict | None = None, preset=None, **kwargs) -> "StitchOPE":
+            bc_kwargs: dict | None = None, preset=None, dynamics_kwargs: dict | None = None,
+            **kwargs) -> "StitchOPE":
         """Fit what is missing from `transitions` and build the estimator.
 
         diffusion: a TrainedDiffusion, a run directory (latest checkpoint, `load_trained_diffusion`) or a
@@ -177,7 +190,8 @@ class StitchOPE(BatchedEstimator):
         or StitchPreset, whose keywords and config fields are set (conflicting explicit ones are a ValueError;
         `stitch_jax.estimators.stitch_preset`). With `sampler.clip_denoised` and no `x0_bounds`, the x̂₀ clip box is
         the dataset's per-column range (`Normalizer.column_bounds`: states over observations and next
-        observations). Other keywords go to `StitchOPE(...)`.
+        observations). With `guidance.dynamics_scale > 0` and no `dynamics`, a `DeltaEnsemble` is fitted
+        (`DeltaEnsemble.fit(**dynamics_kwargs)`, on its own key). Other keywords go to `StitchOPE(...)`.
         """
         guidance = GuidanceConfig.d4rl() if guidance is None else guidance
         if preset is not None:
@@ -211,6 +225,14 @@ class StitchOPE(BatchedEstimator):
             behavior = fit_behavior_cloning(transitions, k_bc, progress=progress, **(bc_kwargs or {}))
         if task is None:
             kwargs.setdefault("init_states", transitions.observations[transitions.episode_starts()])
+        if guidance.dynamics_scale > 0 and kwargs.get("dynamics") is None:
+            from stitch_jax.estimators.model_based import DeltaEnsemble
+
+            kwargs["dynamics"] = DeltaEnsemble.fit(transitions, jax.random.fold_in(as_prng_key(key), 4),
+                                                   progress=progress, **(dynamics_kwargs or {}))
+        elif dynamics_kwargs:
+            raise ValueError("dynamics_kwargs given without dynamics guidance (guidance.dynamics_scale = 0): no "
+                             "dynamics model is fitted")
         sampler = kwargs.get("sampler")
         if sampler is not None and sampler.clip_denoised and kwargs.get("x0_bounds") is None:
             kwargs["x0_bounds"] = Normalizer.column_bounds(transitions)
@@ -219,7 +241,7 @@ class StitchOPE(BatchedEstimator):
     # ------------------------------------------------------------------ the per-(trial, policy) program
     def model_tree(self):
         return (self.diffusion, self.reward, None if self.behavior is None else self.behavior[1], self.init_states,
-                self.x0_bounds)
+                self.x0_bounds, self.dynamics)
 
     def dynamic_args(self):
         """Guidance numbers, the sampler's eta and γ, float32 on every call: new values reuse the compiled program."""
@@ -249,14 +271,25 @@ class StitchOPE(BatchedEstimator):
         else None."""
         return models[4] if sampler.clip_denoised else None
 
+    @staticmethod
+    def dynamics_model(ensemble, guidance: GuidanceConfig):
+        """The `dynamics(obs, act) -> next obs` that `stitch` gets: the ensemble's `mean_next` under dynamics
+        guidance, else None."""
+        if guidance.dynamics_scale == 0:
+            return None
+        if ensemble is None:
+            raise ValueError(f"dynamics guidance (guidance.dynamics_scale = {guidance.dynamics_scale}) needs the "
+                             f"estimator built with dynamics=<DeltaEnsemble> (StitchOPE.fit with that guidance)")
+        return ensemble.mean_next
+
     def _one(self, models, dynamic, params, key):
         """Per-sample returns [N], first non-finite step [] (T_gen if none) and rollouts of one policy and key."""
-        diffusion, reward = models[:2]
+        diffusion, reward, ensemble = models[0], models[1], models[5]
         guidance, sampler, gamma = dynamic
         init, k_stitch, target_score, behavior_score = self.stitch_inputs(models, params, key)
         rollouts = stitch(diffusion, init, k_stitch, self.T_gen, target_score, behavior_score, guidance,
                           self.is_terminal, sampler=sampler, x0_bounds=self.clip_box(models, sampler),
-                          unroll=self.unroll)
+                          unroll=self.unroll, dynamics=self.dynamics_model(ensemble, guidance))
         rewards = reward.predict(rollouts.states, rollouts.actions)
         returns = discounted_returns(rewards, rollouts.alive, gamma, reference=self.returns == "reference")
         return returns, first_nonfinite_step(rollouts, rewards), rollouts
