@@ -98,7 +98,8 @@ def point_ensemble(obs_dim, act_dim, point, *, low=None, high=None, delta=0.0):
     params = jax.tree_util.tree_map_with_path(
         lambda path, x: jnp.zeros_like(x) if "Dense_1" in jax.tree_util.keystr(path) else x, params)
     point = None if point is None else jnp.asarray(point, jnp.float32)
-    return DeltaEnsemble(params=params, normalizer=Normalizer(jnp.zeros(obs_dim + act_dim), jnp.ones(obs_dim + act_dim)),
+    width = obs_dim + act_dim
+    return DeltaEnsemble(params=params, normalizer=Normalizer(jnp.zeros(width), jnp.ones(width)),
                          delta_mean=jnp.full((obs_dim,), delta, jnp.float32), delta_std=jnp.ones(obs_dim),
                          obs_low=point if low is None else jnp.asarray(low, jnp.float32),
                          obs_high=point if high is None else jnp.asarray(high, jnp.float32), hidden=(4,))

@@ -262,7 +262,8 @@ def sample_chunk(diffusion, cond_states, key, target_score: Score | None, behavi
     DDPM) picks the reverse process (`ddpm_step` or `ddim_step`, scanned); `x0_bounds [2, S+A]` (raw units) is the
     x̂₀ clip box, needed with `sampler.clip_denoised` and only then (`check_x0_bounds`); `dynamics(obs [..., S],
     act [..., A]) -> next obs [..., S]` (raw) is the model of dynamics guidance, needed with
-    `guidance.dynamics_scale > 0` and only then; `unroll` is passed to the scan over its K steps. All the chunk's noise is one draw `[K+1, n, T, S+A]` from `key` (`sample_chunk_from_noise`).
+    `guidance.dynamics_scale > 0` and only then; `unroll` is passed to the scan over its K steps. All the chunk's
+    noise is one draw `[K+1, n, T, S+A]` from `key` (`sample_chunk_from_noise`).
     Jittable and vmappable; the same key gives the same windows.
 
     `record(step: SamplerStep) -> pytree`, evaluated inside the scan at every step: returns `(windows, records)`

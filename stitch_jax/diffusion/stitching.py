@@ -50,8 +50,8 @@ def stitch(diffusion, init_states, key, T_gen: int, target_score: Score | None, 
 
     `is_terminal(obs [..., S]) -> bool [...]` on raw states, or None (never terminates). Scores, `guidance`,
     `sampler` (default DDPM), `x0_bounds` (the x̂₀ clip box `[2, S+A]`, raw units, with `sampler.clip_denoised`
-    only) and `dynamics` (with `guidance.dynamics_scale > 0` only) as in `sample_chunk`; `unroll` is passed to the denoising scan. Jittable and
-    vmappable (T_gen static).
+    only) and `dynamics` (with `guidance.dynamics_scale > 0` only) as in `sample_chunk`; `unroll` is passed to the
+    denoising scan. Jittable and vmappable (T_gen static).
 
     `record` as in `sample_chunk`: returns `(rollouts, records)` with every chunk's records stacked `[C, K, ...]`
     (C = `num_chunks`), the chunks of ended rollouts (restarted from their initial state) included: mask them with
