@@ -686,7 +686,7 @@ def test_switch_sweep_data_cache_saves_the_dataset_once_and_loads_it_after(tmp_p
     made, seen = [], []
     data = Transitions(np.ones((4, 3)), np.zeros((4, 1)), np.arange(4.0), np.ones((4, 3)),
                        np.array([0, 0, 0, 1], bool), np.zeros(4, bool))
-    monkeypatch.setattr(sweep.runner, "config_dataset", lambda suite, config: made.append(1) or data)
+    monkeypatch.setattr(sweep.runner.build, "config_dataset", lambda suite, config: made.append(1) or data)
     monkeypatch.setattr(sweep.runner, "run_evaluation",
                         lambda config, run_dir, data=None, **kw: seen.append(data) or _write_one_row(run_dir))
     argv = ["--task", "pendulum", "--estimators", "stitch", "--no-progress", "--out", str(tmp_path / "out"),

@@ -23,6 +23,9 @@ consistency  The behavior policy evaluated as a target by STITCH-OPE (guided, un
 ablations and consistency use the eval phase's STITCH denoiser in WORK/eval/stitch/denoiser, and train it there
 first when the eval phase has not run in WORK (a fresh machine).
 
+--data-cache DIR keeps the generated dataset in DIR (`stitch_jax.runner.cached_dataset`) for the calls that resume
+this one.
+
 Everything lands in --out (default experiments/results/<task>): results.json / .md, figures/, curve.json / .md /
 .png, ablations.json / .md, consistency.json / .md.
 """
@@ -383,6 +386,9 @@ def parse_args(argv=None):
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--work", help="work directory (default runs/benchmark/<task>)")
     parser.add_argument("--out", help="results directory (default experiments/results/<task>)")
+    parser.add_argument("--data-cache", type=pathlib.Path,
+                        help="a folder of generated datasets: the dataset is loaded from "
+                             "<task>_d<dataset_seed>_n<dataset_transitions>.npz there when it exists, else saved there")
     parser.add_argument("--curve-steps", type=lambda s: [int(x) for x in s.split(",")],
                         default=[5000, 10000, 20000, 40000])
     parser.add_argument("--curve-trials", type=int, default=2)
@@ -425,7 +431,7 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     suite = load_suite(config.task, config.suite_root)
     started = time.perf_counter()
-    data = runner.config_dataset(suite, config)
+    data = runner.cached_dataset(suite, config, args.data_cache)
     print(f"[benchmark] {args.task} on {devices.describe()['device']}: {len(data)} transitions "
           f"({time.perf_counter() - started:.1f} s), phases {phases}", flush=True)
     for phase in phases:

@@ -8,7 +8,9 @@
 # landed rows and runs ESTIMATORS (default: the eval config's list) beside them; the rows the runner finished in a
 # call cut short land too. Another phase cut short lands its store as <phase>.partial.json, which the next call
 # resumes from item by item (delete it from the repository once <phase>.json has landed). BENCH_ARGS: more
-# benchmark.py arguments, space-separated (the landed check does not see them).
+# benchmark.py arguments, space-separated (the landed check does not see them). The dataset is kept in
+# RUNS_DIR/datasets, so a later call on the same warm machine resumes on the same arrays (regenerating them on a
+# GPU is not bit-for-bit reproducible, and a half-trained denoiser refuses other data).
 # Returns OUT/<name>.tgz (experiments/results/<task>/ and the log; unpack at the repository root) and
 # OUT/<name>.model.tgz (STITCH-OPE's EMA model when fully trained in this call; unpacks to .gpu-state/<name>/).
 set -u
@@ -26,7 +28,7 @@ log_to "$LOG_DIR/$name.log"
 log "device: $(device_name)"
 if (( ${#todo[@]} == 0 )); then log "nothing left: $phases of $task landed"; exit 0; fi
 mkdir -p "$work"
-args=(--task "$task" --phases "$(IFS=,; echo "${todo[*]}")" --work "$work")
+args=(--task "$task" --phases "$(IFS=,; echo "${todo[*]}")" --work "$work" --data-cache "$RUNS_DIR/datasets")
 for phase in "${todo[@]}"; do
   if [ "$phase" = eval ]; then
     list=$(python3 experiments/gpu/landed.py seed-eval "$task" "${ESTIMATORS:-}" "$work/eval/results.json") || exit 2

@@ -5,7 +5,8 @@
 # SETTING: 'NAME|KEY=VALUE|...' (switch_sweep's --setting). SEED and DSEED: the run seed and dataset_seed of every
 # setting (default 1 and 1, the tuning run on another behavior dataset; DSEED=null is the suite's own dataset);
 # SHARE=1: each distinct denoiser is trained once, by the first setting that needs it; SETS: --set overrides
-# common to every setting, space-separated; ESTIMATORS: comma list (default stitch).
+# common to every setting, space-separated; ESTIMATORS: comma list (default stitch). The dataset is kept in
+# RUNS_DIR/datasets for later calls on the same warm machine.
 # Settings whose results have landed in LAND (default experiments/results/diagnosis/NAME) are not run again. The
 # others land there as they finish (LAND/<setting>/results.{json,md}, figures/, their rows appended to
 # LAND/sweep.md; a FAILED setting lands its row only), so a call cut short keeps the settings it finished.
@@ -30,7 +31,8 @@ budget_start "$budget"
 log_to "$LOG_DIR/$name.log"
 log "device: $(device_name)"
 if (( ${#todo[@]} == 0 )); then log "nothing left: every setting of $sweep has landed in $land"; exit 0; fi
-args=(--task "$task" --set seed="${SEED:-1}" --set dataset_seed="${DSEED:-1}" --out "$root" --no-progress)
+args=(--task "$task" --set seed="${SEED:-1}" --set dataset_seed="${DSEED:-1}" --out "$root" --no-progress
+      --data-cache "$RUNS_DIR/datasets")
 [ "${SHARE:-0}" = 1 ] && args+=(--share-denoiser)
 read -ra sets <<< "${SETS:-}"
 for assignment in ${sets[@]+"${sets[@]}"}; do args+=(--set "$assignment"); done

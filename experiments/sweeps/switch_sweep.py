@@ -23,7 +23,6 @@ import json
 import pathlib
 
 from stitch_jax import cli, paths, runner
-from stitch_jax.data.io import load_npz, save_npz
 from stitch_jax.suites.load import load_suite
 
 
@@ -62,20 +61,6 @@ def denoiser_identity(config: runner.EvalConfig) -> str:
     """What decides a setting's trained STITCH-OPE denoiser: its seed, diffusion and diffusion_overrides (JSON)."""
     stitch = config.fit.get("stitch", {})
     return json.dumps([config.seed, stitch.get("diffusion"), stitch.get("diffusion_overrides")], sort_keys=True)
-
-
-def cached_dataset(cache_dir, suite, config: runner.EvalConfig):
-    """The sweep's dataset (`runner.config_dataset`); with a `cache_dir`, loaded from the file named by the task,
-    dataset_seed and dataset_transitions there when it exists, else generated and saved there."""
-    if cache_dir is None:
-        return runner.config_dataset(suite, config)
-    path = cache_dir / f"{config.task}_d{config.dataset_seed}_n{config.dataset_transitions}.npz"
-    if path.is_file():
-        print(f"== dataset from {path}", flush=True)
-        return load_npz(path)
-    data = runner.config_dataset(suite, config)
-    save_npz(path, data)
-    return data
 
 
 def parse_args(argv=None):
@@ -122,7 +107,7 @@ def main(argv=None):
     out = pathlib.Path(args.out or f"runs/switch_sweep/{args.task}")
     out.mkdir(parents=True, exist_ok=True)
     suite = load_suite(common.task, common.suite_root)
-    data = cached_dataset(args.data_cache, suite, common)
+    data = runner.cached_dataset(suite, common, args.data_cache)
     trainers = {}  # denoiser_identity -> the name of the first setting that trains that denoiser
     for name, config in configs.items():
         trainer = trainers.setdefault(denoiser_identity(config), name)

@@ -33,8 +33,8 @@ keys, denoisers, `build_estimator`), `results` (results dict, provenance, result
 `execution` (`run_evaluation`: sequential, parallel workers, resume, figures). Every public name is here.
 """
 
-from stitch_jax.runner.build import (PURPOSE, EstimatorUnavailable, build_estimator, config_dataset, dataset_key,
-                                     diffusion_config, estimator_classes, estimator_key, fit_keywords,
+from stitch_jax.runner.build import (PURPOSE, EstimatorUnavailable, build_estimator, cached_dataset, config_dataset,
+                                     dataset_key, diffusion_config, estimator_classes, estimator_key, fit_keywords,
                                      horizon_keywords, resolve_estimator, trained_denoiser)
 from stitch_jax.runner.config import (DEFAULTS, ESTIMATOR_NAMES, RUN_KEYS, EvalConfig, FigureSettings,
                                       apply_override, as_eval_config, load_config, merge_config, parse_value,
@@ -46,8 +46,8 @@ from stitch_jax.runner.results import (FIGURES, METRICS, RESULTS_JSON, RESULTS_M
                                        write_atomic, write_results)
 
 __all__ = [
-    "PURPOSE", "EstimatorUnavailable", "build_estimator", "config_dataset", "dataset_key", "diffusion_config",
-    "estimator_classes", "estimator_key", "fit_keywords", "horizon_keywords", "resolve_estimator",
+    "PURPOSE", "EstimatorUnavailable", "build_estimator", "cached_dataset", "config_dataset", "dataset_key",
+    "diffusion_config", "estimator_classes", "estimator_key", "fit_keywords", "horizon_keywords", "resolve_estimator",
     "trained_denoiser",
     "DEFAULTS", "ESTIMATOR_NAMES", "RUN_KEYS", "EvalConfig", "FigureSettings", "apply_override", "as_eval_config",
     "load_config", "merge_config", "parse_value", "split_assignment", "validate_config",

@@ -96,6 +96,24 @@ def config_dataset(suite, config: EvalConfig | dict):
     return suite.dataset(config.dataset_transitions, key=dataset_key(suite, config.dataset_seed))
 
 
+def cached_dataset(suite, config: EvalConfig | dict, cache_dir=None):
+    """`config_dataset`, or with a `cache_dir`, the file `<task>_d<dataset_seed>_n<dataset_transitions>.npz` there
+    when it exists, else generated and saved there (atomically). Runs that resume from each other then see the same
+    arrays even where regenerating them is not bit-for-bit reproducible (MJX rollouts on a GPU)."""
+    if cache_dir is None:
+        return config_dataset(suite, config)
+    from stitch_jax.data.io import load_npz, save_npz
+
+    config = as_eval_config(config)
+    path = pathlib.Path(cache_dir) / f"{config.task}_d{config.dataset_seed}_n{config.dataset_transitions}.npz"
+    if path.is_file():
+        print(f"== dataset from {path}", flush=True)
+        return load_npz(path)
+    data = config_dataset(suite, config)
+    save_npz(path, data)
+    return data
+
+
 # ---------------------------------------------------------------------------------------------- denoisers
 def diffusion_config(spec, overrides=None, preset=None):
     """The DiffusionConfig of the denoiser config JSON `spec` (`paths.resolve`d; its `task` and `data` keys
