@@ -172,9 +172,11 @@ def test_sampler_config_checks_and_round_trip():
     config = SamplerConfig(method="ddim", steps=8, eta=0.5)
     assert SamplerConfig.from_dict(config.to_dict()) == config
     assert config.to_dict() == {"method": "ddim", "steps": 8, "eta": 0.5, "clip_denoised": False,
-                                "matmul_dtype": "float32", "matmul_precision": "default"}
-    clipping = SamplerConfig(clip_denoised=True)
+                                "clip_actions": False, "matmul_dtype": "float32", "matmul_precision": "default"}
+    clipping = SamplerConfig(clip_denoised=True, clip_actions=True)
     assert SamplerConfig.from_dict(clipping.to_dict()) == clipping
+    with pytest.raises(TypeError, match="clip_actions must be a bool"):
+        SamplerConfig(clip_actions=1)
     assert len(jax.tree_util.tree_leaves(config)) == 1  # eta traced, method and steps static
     assert SamplerConfig().n_steps(32) == 32 and config.n_steps(32) == 8
     for bad, message in [(dict(method="dpm"), "method must be one of"), (dict(method="ddim", steps=0), "steps"),

@@ -18,7 +18,7 @@ from test_sampler import NORM, S, make_diffusion
 from stitch_jax.data.normalize import Normalizer
 from stitch_jax.diffusion.dynamics_guidance import follow_dynamics
 from stitch_jax.diffusion.guidance import GuidanceConfig
-from stitch_jax.diffusion.sampler import sample_chunk
+from stitch_jax.diffusion.sampler import SamplerConfig, sample_chunk
 from stitch_jax.estimators.model_based import DeltaEnsemble, _GaussianMLP
 from stitch_jax.estimators.stitch import StitchOPE
 from stitch_jax.policies.gaussian import GaussianPolicy
@@ -73,6 +73,36 @@ def test_the_last_step_puts_the_window_s_states_on_the_model(scale, guidance):
     np.testing.assert_array_equal(window[:, 0, :S], cond)
     plain = np.asarray(run(diff, cond, key, score, None, dataclasses.replace(guidance, dynamics_scale=0.0)))
     assert np.abs(plain[:, 1:, :S] - window[:, 1:, :S]).mean() > 0.1
+
+
+def test_clip_actions_bounds_the_guided_actions_the_dynamics_model_sees():
+    """`clip_actions`: the guide pulls every action toward 2.0 (±0.25 a step) while the box's action column is
+    [−0.5, 0.5] and the data's raw actions are N(2.6, 2.7²), so the guided means leave the box on both sides. With
+    the switch every generated action is the last step's guided mean clipped to [−0.5, 0.5] (many sit on a bound),
+    and at λ = 1 the states are f(row before, clipped action). The box's state columns, far narrower than the data,
+    are not applied (no clip_denoised). Without the switch most actions lie outside [−0.5, 0.5]."""
+    n = 256
+    guidance = GuidanceConfig.pendulum(action_scale=0.25, dynamics_scale=1.0)
+    diff = make_diffusion(T=4, D=8)
+    cond = jnp.asarray(np.random.default_rng(1).normal(0, 1, (n, S)), jnp.float32)
+    key, score = jax.random.PRNGKey(4), unit_gaussian_score(2.0)
+    box = np.array([[-0.01, -0.01, -0.5], [0.01, 0.01, 0.5]], np.float32)
+    run = jax.jit(sample_chunk, static_argnums=(3, 4), static_argnames=("record", "dynamics", "sampler"))
+    window, steps = run(diff, cond, key, score, None, guidance, dynamics=linear_dynamics, record=lambda step: step,
+                        sampler=SamplerConfig(clip_actions=True), x0_bounds=box)
+    window = np.asarray(window)
+    act = window[..., S:]
+    guided = np.asarray(NORM.unnormalize(steps.mean[-1]))[..., S:]  # the denoiser's mean at t = 0, raw
+    guided = guided + 0.25 * np.sign(2.0 - guided)  # unit rows of the score 2.0 − a (one action column)
+    np.testing.assert_allclose(act, np.clip(guided, -0.5, 0.5), atol=1e-3)
+    assert np.mean(np.isclose(np.abs(act), 0.5)) > 0.3
+    before = np.array(NORM.unnormalize(steps.mean[-1]))[..., :S]
+    predicted = before[:, :-1] * GAIN + np.concatenate([act[:, :-1], -2 * act[:, :-1]], -1)
+    predicted[:, 0] = np.asarray(cond) * GAIN + np.concatenate([act[:, 0], -2 * act[:, 0]], -1)
+    np.testing.assert_allclose(window[:, 1:, :S], predicted, rtol=1e-4, atol=1e-4)
+    assert np.mean(np.abs(window[:, 1:, :S]) > 0.01) > 0.9
+    free = np.asarray(run(diff, cond, key, score, None, guidance, dynamics=linear_dynamics))
+    assert np.mean(np.abs(free[..., S:]) > 0.5) > 0.6
 
 
 def test_dynamics_guidance_needs_its_model_and_its_scale():

@@ -263,7 +263,8 @@ def test_clip_denoised_needs_a_finite_ordered_box_of_the_right_shape():
             (clip, np.array([[0.0, 0, 0], [1.0, np.inf, 1]]), r"finite; columns \[1\]"),
             (clip, np.array([[0.0, 0, np.nan], [1.0, 1, 1]]), r"finite; columns \[2\]"),
             (clip, np.array([[1.0, 0, 0], [0.0, 1, 1]]), r"lower <= upper.*columns \[0\]"),
-            (SamplerConfig(), np.zeros((2, 3)), "clip_denoised is off")]:
+            (SamplerConfig(clip_actions=True), None, r"clip_actions needs x0_bounds of shape \(2, 3\)"),
+            (SamplerConfig(), np.zeros((2, 3)), "clip_denoised and clip_actions are off")]:
         with pytest.raises(ValueError, match=match):
             sample_chunk(make_diffusion(), cond, jax.random.PRNGKey(0), None, None, GuidanceConfig.unguided(),
                          sampler=sampler, x0_bounds=bounds)

@@ -200,10 +200,10 @@ def test_fit_uses_dataset_episode_starts_without_a_task(unet_estimator):
 
 
 def test_fit_stores_the_dataset_box_on_the_estimator(unet_estimator):
-    """`sampler.clip_denoised` without bounds: fit stores the per-column range of the logged rows (states over
-    observations and next observations, actions over actions) as the estimator's `x0_bounds`, not in the sampler;
-    the estimator runs; construction without bounds, or with a bad box, is an error; without the clip there is
-    no box."""
+    """`sampler.clip_denoised` (or `clip_actions` alone) without bounds: fit stores the per-column range of the
+    logged rows (states over observations and next observations, actions over actions) as the estimator's
+    `x0_bounds`, not in the sampler; the estimator runs; construction without bounds, or with a bad box, is an
+    error; without either clip there is no box."""
     est, _, _ = unet_estimator
     obs = np.array([[0.0, 1, 2], [3, -4, 5], [1, 1, 1]], np.float32)
     next_obs = np.array([[9.0, 1, 2], [0, 0, 0], [1, 1, -7]], np.float32)
@@ -226,8 +226,12 @@ def test_fit_stores_the_dataset_box_on_the_estimator(unet_estimator):
         build(sampler=SamplerConfig(clip_denoised=True))
     with pytest.raises(ValueError, match=r"lower <= upper.*columns \[3\]"):
         build(sampler=SamplerConfig(clip_denoised=True), x0_bounds=[[0, 0, 0, 1.0], [1, 1, 1, 0.0]])
-    with pytest.raises(ValueError, match="clip_denoised is off"):
+    with pytest.raises(ValueError, match="clip_denoised and clip_actions are off"):
         build(x0_bounds=fitted.x0_bounds)
+    actions_only = StitchOPE.fit(data, est.target_policy, jax.random.PRNGKey(0), diffusion=est.diffusion,
+                                 reward=lambda o, a: o[..., 0], behavior=est.behavior, T_gen=5, progress=False,
+                                 sampler=SamplerConfig(clip_actions=True))
+    np.testing.assert_array_equal(actions_only.x0_bounds, fitted.x0_bounds)
 
 
 def test_fit_trains_the_dynamics_model_of_dynamics_guidance(unet_estimator):

@@ -435,7 +435,7 @@ def test_preset_is_plain_data_with_every_switch():
         "keywords": {"score_mode": "reference", "behavior_score_mode": "reference", "termination": "reference",
                      "returns": "reference", "reward": "reference"},
         "guidance": {"condition_first": False},
-        "sampler": {"clip_denoised": False, "matmul_precision": "highest"},
+        "sampler": {"clip_denoised": False, "clip_actions": False, "matmul_precision": "highest"},
         "diffusion": {"windows": "reference"}}
     json.dumps(ORIGINAL.to_dict())
     with pytest.raises(ValueError, match="unknown StitchOPE preset 'paper'; known: original"):
@@ -498,6 +498,7 @@ def test_the_eval_config_key_reaches_the_fit_and_the_denoiser_trained_by_the_run
     assert kwargs["preset"] == "original" and trained[2].windows == "reference" and trained[2].steps == 60000
     assert kwargs["guidance"] == GuidanceConfig.d4rl() and "sampler" not in kwargs and "reward" not in kwargs
     for bad, match in [({"sampler": {"clip_denoised": True}}, r"fit.stitch.sampler.clip_denoised=False"),
+                       ({"sampler": {"clip_actions": True}}, r"fit.stitch.sampler.clip_actions=False"),
                        ({"guidance": {"condition_first": True}}, r"fit.stitch.guidance.condition_first=False"),
                        ({"diffusion_overrides": {"windows": "episode"}}, r"denoiser.json \(with diffusion_overrides"
                                                                          r"\): windows='reference'")]:

@@ -63,7 +63,8 @@ class SamplerConfig(DictConfig):
     method: "ddpm" (ancestral sampling over all D training steps, the default) or "ddim". steps: the number K of
     DDIM steps (1 ≤ K ≤ D), None = all D; "ddpm" takes None only. eta: DDIM noise scale in [0, 1] (0:
     deterministic; 1 with K = D: DDPM); "ddpm" takes 0 only. clip_denoised (static): clip x̂₀ to the box
-    `x0_bounds` that the sampling function is given (see the module doc).
+    `x0_bounds` that the sampling function is given (see the module doc). clip_actions (static): clip the guided
+    mean's actions to that box's action columns at every step, before dynamics guidance (see the module doc).
     matmul_dtype (static): the operand type of the denoiser's matmuls while sampling ("float32", the default, or
     "bfloat16": bfloat16 operands, float32 accumulation). The parameters stay float32.
     matmul_precision (static): the precision of every float32 matmul and convolution of the chunk (the denoiser's
@@ -76,6 +77,7 @@ class SamplerConfig(DictConfig):
     steps: int | None = struct.field(pytree_node=False, default=None)
     eta: float = 0.0
     clip_denoised: bool = struct.field(pytree_node=False, default=False)
+    clip_actions: bool = struct.field(pytree_node=False, default=False)
     matmul_dtype: str = struct.field(pytree_node=False, default="float32")
     matmul_precision: str = struct.field(pytree_node=False, default="default")
 
@@ -104,8 +106,9 @@ class SamplerConfig(DictConfig):
         if self.matmul_precision == "highest" and self.matmul_dtype != "float32":
             raise ValueError(f"SamplerConfig.matmul_precision='highest' is full float32, which contradicts "
                              f"matmul_dtype={self.matmul_dtype!r}")
-        if not isinstance(self.clip_denoised, bool):
-            raise TypeError(f"SamplerConfig.clip_denoised must be a bool, got {self.clip_denoised!r}")
+        for name in ("clip_denoised", "clip_actions"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"SamplerConfig.{name} must be a bool, got {getattr(self, name)!r}")
 
     @classmethod
     def from_dict(cls, d: dict) -> "SamplerConfig":
@@ -125,18 +128,24 @@ class SamplerConfig(DictConfig):
         return self.steps
 
 
+def uses_box(sampler: SamplerConfig) -> bool:
+    """Whether `sampler` clips to a box (`clip_denoised` or `clip_actions`), i.e. needs `x0_bounds`."""
+    return sampler.clip_denoised or sampler.clip_actions
+
+
 def check_x0_bounds(x0_bounds, sampler: SamplerConfig, transition_dim: int):
-    """The x̂₀ clip box for `sampler`: float32 `[2, transition_dim = S+A]` (raw units, row 0 the lower and row 1 the
-    upper bound per column) with `clip_denoised`, None without. ValueError when `clip_denoised` has no box, the box
-    has another shape, a concrete box is not finite or has lower > upper somewhere, or a box comes without
-    `clip_denoised` (it would be ignored)."""
-    if not sampler.clip_denoised:
+    """The clip box for `sampler`: float32 `[2, transition_dim = S+A]` (raw units, row 0 the lower and row 1 the
+    upper bound per column) with `clip_denoised` or `clip_actions`, None without. ValueError when such a sampler has
+    no box, the box has another shape, a concrete box is not finite or has lower > upper somewhere, or a box comes
+    without either switch (it would be ignored)."""
+    if not uses_box(sampler):
         if x0_bounds is not None:
-            raise ValueError("x0_bounds given but SamplerConfig.clip_denoised is off: the box would be ignored; pass "
-                             "SamplerConfig(clip_denoised=True) or no x0_bounds")
+            raise ValueError("x0_bounds given but SamplerConfig.clip_denoised and clip_actions are off: the box would "
+                             "be ignored; pass SamplerConfig(clip_denoised=True) or no x0_bounds")
         return None
     if x0_bounds is None:
-        raise ValueError(f"SamplerConfig.clip_denoised needs x0_bounds of shape (2, {transition_dim}) (raw units; "
+        switch = "clip_denoised" if sampler.clip_denoised else "clip_actions"
+        raise ValueError(f"SamplerConfig.{switch} needs x0_bounds of shape (2, {transition_dim}) (raw units; "
                          "StitchOPE.fit takes them from the dataset)")
     if tuple(np.shape(x0_bounds)) != (2, transition_dim):
         raise ValueError(f"x0_bounds must have shape (2, {transition_dim}) (lower, upper per S+A column), got "
@@ -187,7 +196,8 @@ class ChunkContext:
 
     diffusion: the TrainedDiffusion; model: its denoiser module at the sampler's matmul dtype; cond_states `[n, S]`
     raw and cond `[n, S]` normalised; the scores, `guidance` and `dynamics` as in `sample_chunk`; x0_clip
-    `[2, S+A]`: the normalised bounds of x̂₀, None: no clip.
+    `[2, S+A]`: the normalised bounds of x̂₀, None: no clip; action_box `[2, A]`: the raw bounds of the guided
+    mean's actions, None: no clip.
     """
 
     diffusion: Any
@@ -199,6 +209,7 @@ class ChunkContext:
     guidance: GuidanceConfig
     x0_clip: jax.Array | None
     dynamics: Dynamics | None = None
+    action_box: jax.Array | None = None
 
     def condition(self, x):
         """`x [n, T, S+A]` (normalised) with row 0's state set to the conditioning state."""
@@ -208,12 +219,14 @@ class ChunkContext:
         """The guided mean (normalised; `guidance.guide_actions`, then `follow_dynamics` with a dynamics scale, in
         raw units), `mu` itself without either."""
         g, d = self.guidance, self.diffusion
-        if not g.enabled and g.dynamics_scale == 0:
+        if not g.enabled and g.dynamics_scale == 0 and self.action_box is None:
             return mu
         m = d.normalizer.unnormalize(mu)
         if g.enabled:
             m = guide_actions(g, m, self.cond_states, d.obs_dim, self.target_score, self.behavior_score, t,
                               d.config.n_diffusion_steps, weight=weight)
+        if self.action_box is not None:
+            m = m.at[..., d.obs_dim:].set(jnp.clip(m[..., d.obs_dim:], self.action_box[0], self.action_box[1]))
         if g.dynamics_scale > 0:
             m = follow_dynamics(m.at[:, 0, :d.obs_dim].set(self.cond_states), self.dynamics, d.obs_dim,
                                 g.dynamics_scale)
@@ -314,13 +327,14 @@ def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score |
                          f"{tuple(noise.shape)}")
     normalizer = diffusion.normalizer
     x0_bounds = check_x0_bounds(x0_bounds, sampler, S + A)
-    x0_clip = None if x0_bounds is None else normalizer.normalize(x0_bounds)
+    x0_clip = None if not sampler.clip_denoised else normalizer.normalize(x0_bounds)
+    action_box = None if not sampler.clip_actions else x0_bounds[:, S:]
     cond = normalizer.take(0, S).normalize(cond_states)
     model = diffusion.model
     if sampler.matmul_dtype != "float32":
         model = model.clone(compute_dtype=sampler.matmul_dtype)
     ctx = ChunkContext(diffusion, model, cond_states, cond, target_score, behavior_score, guidance, x0_clip,
-                       dynamics)
+                       dynamics, action_box)
 
     if sampler.method == "ddpm":
         step_fn, steps = ddpm_step, (jnp.arange(D - 1, -1, -1, dtype=jnp.int32), noise[1:])

@@ -35,7 +35,7 @@ import numpy as np
 from stitch_jax.data.normalize import Normalizer
 from stitch_jax.diffusion.config import DiffusionConfig
 from stitch_jax.diffusion.guidance import GuidanceConfig
-from stitch_jax.diffusion.sampler import SamplerConfig, check_x0_bounds
+from stitch_jax.diffusion.sampler import SamplerConfig, check_x0_bounds, uses_box
 from stitch_jax.diffusion.stitching import Rollouts, discounted_returns, stitch
 from stitch_jax.envs.registry import TERMINATIONS, reference_is_terminal
 from stitch_jax.estimators.base import BatchedEstimator
@@ -234,7 +234,7 @@ class StitchOPE(BatchedEstimator):
             raise ValueError("dynamics_kwargs given without dynamics guidance (guidance.dynamics_scale = 0): no "
                              "dynamics model is fitted")
         sampler = kwargs.get("sampler")
-        if sampler is not None and sampler.clip_denoised and kwargs.get("x0_bounds") is None:
+        if sampler is not None and uses_box(sampler) and kwargs.get("x0_bounds") is None:
             kwargs["x0_bounds"] = Normalizer.column_bounds(transitions)
         return cls(diffusion, reward, target_policy, behavior=behavior, guidance=guidance, task=task, **kwargs)
 
@@ -267,9 +267,9 @@ class StitchOPE(BatchedEstimator):
         return init, k_stitch, target_score, behavior_score
 
     def clip_box(self, models, sampler: SamplerConfig):
-        """The x̂₀ clip box `stitch` gets: the fitted `x0_bounds [2, S+A]` (from `models`) when `sampler` clips,
-        else None."""
-        return models[4] if sampler.clip_denoised else None
+        """The clip box `stitch` gets: the fitted `x0_bounds [2, S+A]` (from `models`) when `sampler` clips x̂₀ or
+        the guided actions, else None."""
+        return models[4] if uses_box(sampler) else None
 
     @staticmethod
     def dynamics_model(ensemble, guidance: GuidanceConfig):

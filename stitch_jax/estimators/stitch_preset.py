@@ -21,7 +21,8 @@ The "original" preset, entry by entry (paths in the repository `STITCH-OPE/stitc
 - guidance: `condition_first=False`, the first repetition's scores at the posterior mean before the conditioning
   state is re-imposed (`diffusion.py` `default_sample_fn`).
 - sampler: `clip_denoised=False`, no x̂₀ clip (`GaussianDiffusion(clip_denoised=False)` in `diffuser.py`);
-  `matmul_precision="highest"`, float32 products throughout the chunk (PyTorch's default for its linear layers).
+  `clip_actions=False`, guided actions are not clipped to the action box (`default_sample_fn` adds the guide to
+  the posterior mean and nothing bounds it); `matmul_precision="highest"`, float32 products throughout the chunk (PyTorch's default for its linear layers).
 - diffusion: `windows="reference"`, training windows that hold a terminal or timeout flag are dropped
   (`opelab/examples/d4rl/diffusion_trainer.py` `extract_valid_trajectories_v2`).
 
@@ -99,7 +100,7 @@ ORIGINAL = StitchPreset(
     keywords={"score_mode": "reference", "behavior_score_mode": "reference", "termination": "reference",
               "returns": "reference", "reward": "reference"},
     guidance={"condition_first": False},
-    sampler={"clip_denoised": False, "matmul_precision": "highest"},
+    sampler={"clip_denoised": False, "clip_actions": False, "matmul_precision": "highest"},
     diffusion={"windows": "reference"},
 )
 """The original STITCH-OPE code's numerics (see the module doc for the source of each entry)."""
