@@ -31,6 +31,15 @@ before μ is formed, and in DDIM ε̂ is recomputed from the clipped x̂₀. It 
 2020, §3.3, to the data's [−1, 1]), with the data's box in place of [−1, 1]: a generated state cannot leave the range
 of the logged states, so an out-of-range window cannot condition the next chunk and compound. The switch is a
 setting, the box is data: `check_x0_bounds` checks the pair.
+
+Action clipping (`SamplerConfig(clip_actions=True)`, same box; off by default, the reference does not bound the
+guided actions): at every step, after policy guidance and before dynamics guidance, the guided mean's actions are
+clipped to the box's action columns (the dataset's action range, inside the MJX tasks' [−1, 1], where the
+actuators clamp ctrl anyway). The guide can push an action past the range, where the tanh-Gaussian score is 0
+and nothing pulls it back; the dynamics model and the reward model would then be queried outside their data, and
+the real system would not see that action at all. Clipping is the projection of each step onto the feasible set,
+as in projected diffusion sampling (Christopher, Baek and Fioretto 2024, "Constrained synthesis with projected
+diffusion models").
 """
 
 import contextlib
