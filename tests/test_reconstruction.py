@@ -64,3 +64,8 @@ def test_sampler_adds_the_push_and_default_is_off():
     with pytest.raises(ValueError, match="needs the DDPM sampler"):
         sample_chunk(diffusion, cond, key, target, None, GuidanceConfig.pendulum(reconstruction_scale=0.5),
                      sampler=SamplerConfig(method="ddim", steps=1))
+    box = np.stack([np.full(S + 1, -1.0), np.full(S + 1, 1.0)])
+    for clip in (SamplerConfig(clip_denoised=True), SamplerConfig(clip_actions=True)):
+        with pytest.raises(ValueError, match="clipping .* not implemented with reconstruction guidance"):
+            sample_chunk(diffusion, cond, key, target, None, GuidanceConfig.pendulum(reconstruction_scale=0.5),
+                         sampler=clip, x0_bounds=box)

@@ -324,9 +324,9 @@ def sample_chunk_from_noise(diffusion, cond_states, noise, target_score: Score |
         raise ValueError("a dynamics model was given but GuidanceConfig.dynamics_scale is 0: it would be ignored; set "
                          "dynamics_scale > 0 or pass no dynamics")
     reconstruct = guidance.enabled and guidance.reconstruction_scale > 0
-    if reconstruct and sampler.clip_denoised:
-        raise ValueError("x̂₀ clipping (SamplerConfig.clip_denoised) is not implemented with reconstruction guidance "
-                         "(GuidanceConfig.reconstruction_scale > 0)")
+    if reconstruct and uses_box(sampler):
+        raise ValueError("x̂₀ and action clipping (SamplerConfig.clip_denoised, clip_actions) are not implemented with "
+                         "reconstruction guidance (GuidanceConfig.reconstruction_scale > 0)")
     if reconstruct and sampler.method != "ddpm":
         raise ValueError(f"reconstruction guidance (GuidanceConfig.reconstruction_scale > 0) needs the DDPM sampler, "
                          f"got method {sampler.method!r}")
