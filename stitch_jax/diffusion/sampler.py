@@ -6,6 +6,7 @@ DDPM (the default, `SamplerConfig()`: every one of the D training steps):
     for t = D-1 .. 0 (one lax.scan step each, schedule arrays indexed by t):
         μ, σ = posterior mean / std of x_{t-1} given x_t      (denoise_mean; x̂₀ not clipped)
         m = guide_actions(U(μ))                              (raw units; s_0 re-imposed)
+        (action clip, SamplerConfig.clip_actions: m's actions clipped to the box's action columns)
         (dynamics guidance, GuidanceConfig.dynamics_scale > 0: m's states follow the dynamics model, see
          dynamics_guidance.py)
         (reconstruction guidance, GuidanceConfig.reconstruction_scale > 0: N(m) += its push, see reconstruction.py)
@@ -225,8 +226,8 @@ class ChunkContext:
         return x.at[:, 0, :self.diffusion.obs_dim].set(self.cond)
 
     def guide(self, mu, t, weight):
-        """The guided mean (normalised; `guidance.guide_actions`, then `follow_dynamics` with a dynamics scale, in
-        raw units), `mu` itself without either."""
+        """The guided mean (normalised; `guidance.guide_actions`, then the action clip with an `action_box`, then
+        `follow_dynamics` with a dynamics scale, in raw units), `mu` itself without any of them."""
         g, d = self.guidance, self.diffusion
         if not g.enabled and g.dynamics_scale == 0 and self.action_box is None:
             return mu
