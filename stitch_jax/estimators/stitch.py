@@ -82,9 +82,9 @@ class StitchOPE(BatchedEstimator):
     `x0_bounds`, `clip_actions=True` the guided actions to its action columns). x0_bounds: the clip box `[2, S+A]`
     (raw units, lower and upper per column), needed with `sampler.clip_denoised` or `clip_actions` and only then
     (`check_x0_bounds`); `fit` sets it to the dataset's per-column range; kept as `self.x0_bounds` (fitted state,
-    float32, None without either clip). dynamics: a `DeltaEnsemble` (its
-    `mean_next` is the model of dynamics guidance), needed with `guidance.dynamics_scale > 0` and only then (a
-    constructor argument: the ensemble is not rebuilt when the guidance changes). unroll: unroll of the denoising
+    float32, None without either clip). dynamics: a `DeltaEnsemble` (its `mean_next` is the model of dynamics
+    guidance), needed with `guidance.dynamics_scale > 0` and only then (a constructor argument: the ensemble is not
+    rebuilt when the guidance changes). unroll: unroll of the denoising
     scan (performance only).
 
     Settings are fixed at construction, except `guidance`, `sampler` and `gamma`, which are passed to the compiled
@@ -191,8 +191,9 @@ class StitchOPE(BatchedEstimator):
         or StitchPreset, whose keywords and config fields are set (conflicting explicit ones are a ValueError;
         `stitch_jax.estimators.stitch_preset`). With `sampler.clip_denoised` or `clip_actions` and no
         `x0_bounds`, the clip box is the dataset's per-column range (`Normalizer.column_bounds`: states over
-        observations and next observations). With `guidance.dynamics_scale > 0` and no `dynamics`, a `DeltaEnsemble` is fitted
-        (`DeltaEnsemble.fit(**dynamics_kwargs)`, on its own key). Other keywords go to `StitchOPE(...)`.
+        observations and next observations). With `guidance.dynamics_scale > 0` and no `dynamics`, a
+        `DeltaEnsemble` is fitted (`DeltaEnsemble.fit(**dynamics_kwargs)`, on its own key). Other keywords go to
+        `StitchOPE(...)`.
         """
         guidance = GuidanceConfig.d4rl() if guidance is None else guidance
         if preset is not None:

@@ -22,7 +22,8 @@ The "original" preset, entry by entry (paths in the repository `STITCH-OPE/stitc
   state is re-imposed (`diffusion.py` `default_sample_fn`).
 - sampler: `clip_denoised=False`, no x̂₀ clip (`GaussianDiffusion(clip_denoised=False)` in `diffuser.py`);
   `clip_actions=False`, guided actions are not clipped to the action box (`default_sample_fn` adds the guide to
-  the posterior mean and nothing bounds it); `matmul_precision="highest"`, float32 products throughout the chunk (PyTorch's default for its linear layers).
+  the posterior mean and nothing bounds it); `matmul_precision="highest"`, float32 products throughout the chunk
+  (PyTorch's default for its linear layers).
 - diffusion: `windows="reference"`, training windows that hold a terminal or timeout flag are dropped
   (`opelab/examples/d4rl/diffusion_trainer.py` `extract_valid_trajectories_v2`).
 
