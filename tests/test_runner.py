@@ -285,6 +285,17 @@ def test_eval_config_overrides_match_the_dict_form_and_name_bad_keys():
         config.trials = 3
 
 
+def test_a_string_override_takes_quoted_and_bare_text_alike():
+    """Over a str value, `KEY="text"` and `KEY=text` set the same string (no quotes kept), a number's text stays
+    text, and over an unset key a bare word is a string."""
+    config = runner.merge_config({"task": "pendulum", "fit": {"stitch": {"score_mode": "autodiff"}}})
+    quoted = runner.apply_override(config, "fit.stitch.score_mode", '"reference"')
+    bare = runner.apply_override(config, "fit.stitch.score_mode", "reference")
+    assert quoted["fit"]["stitch"]["score_mode"] == bare["fit"]["stitch"]["score_mode"] == "reference"
+    assert runner.parse_value("12", "a") == "12" and runner.parse_value("[1]", "a") == "[1]"
+    assert runner.parse_value("reference") == "reference" and runner.parse_value('"x"') == "x"
+
+
 def test_the_estimator_table_is_the_registry():
     """`stitch_jax.estimators.ESTIMATORS` names every estimator class by its own `name`, in table order."""
     from stitch_jax import estimators

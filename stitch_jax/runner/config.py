@@ -211,7 +211,8 @@ def split_assignment(text: str) -> tuple[str, str]:
 
 def parse_value(text: str, current=None):
     """`--set` value text as JSON (numbers, true/false, null, lists, dicts), else the plain string; converted to
-    the type of `current` when there is one (int -> float allowed, a str stays a str), else TypeError/ValueError."""
+    the type of `current` when there is one (int -> float allowed; over a str, a JSON string gives its text,
+    `"reference"` and `reference` alike, anything else the plain text), else TypeError/ValueError."""
     try:
         value = json.loads(text)
     except json.JSONDecodeError:
@@ -219,7 +220,7 @@ def parse_value(text: str, current=None):
     if current is None or value is None:
         return value
     if isinstance(current, str):
-        return text
+        return value if isinstance(value, str) else text
     if isinstance(current, bool):
         if not isinstance(value, bool):
             raise ValueError(f"expected true or false, got {text!r}")
