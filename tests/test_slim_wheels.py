@@ -6,8 +6,6 @@ import subprocess
 import sys
 import zipfile
 
-import pytest
-
 SCRIPT = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "gpu" / "slim_wheels.py"
 
 

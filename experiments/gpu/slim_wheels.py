@@ -44,9 +44,9 @@ def main(argv=None) -> int:
     if not wheels:
         sys.exit(f"slim_wheels: no *.whl in {args.dir}")
     for wheel in wheels:
-        before = wheel.stat().st_size
+        before = wheel.stat().st_size / 2**20
         dropped = slim(wheel)
-        print(f"{wheel.name}: {before / 2**20:.1f} -> {wheel.stat().st_size / 2**20:.1f} MiB ({dropped} entries dropped)")
+        print(f"{wheel.name}: {before:.1f} -> {wheel.stat().st_size / 2**20:.1f} MiB ({dropped} entries dropped)")
     print(f"total {sum(w.stat().st_size for w in wheels) / 2**20:.1f} MiB")
     return 0
 
